@@ -1,0 +1,3 @@
+from dvmcli.cli import main
+
+main()

@@ -1,0 +1,236 @@
+"""The public API: ``Estimator.from_pretrained(...)(ref, query, ...) -> PoseResult``."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dvmcli.config import EstimatorConfig
+from dvmcli.crop import crop_square
+from dvmcli.detect import Detection, check_box_in_image, get_detector
+from dvmcli.errors import InputError
+from dvmcli.geometry import geodesic_angle_deg, matrix_to_quaternion
+from dvmcli.io.images import load_image
+from dvmcli.io.intrinsics import default_K, parse_K
+from dvmcli.io.pairs import parse_box, parse_rotation
+from dvmcli.rotation import RotationBackend, get_rotation_backend
+from dvmcli.translation import TranslationEstimate, estimate_translation
+
+__all__ = ["Estimator", "PoseResult"]
+
+ImageLike = str | Path | np.ndarray
+
+
+def _floats(a: np.ndarray) -> list:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+@dataclass(frozen=True)
+class PoseResult:
+    """The pose of the object in the query relative to the reference.
+
+    Frames: OpenCV cameras; ``delta_R`` ``(3,3)`` maps reference-camera
+    coordinates to query-camera coordinates, ``R_q = delta_R @ R_r``.
+    """
+
+    id: str  # pair id
+    ref: str  # reference image (path, or "<array>")
+    query: str  # query image
+    delta_R: np.ndarray  # (3,3) relative rotation, reference camera -> query camera
+    query_rotation: np.ndarray | None  # (3,3) R_q, object -> query camera, if R_r was given
+    translation: TranslationEstimate  # query object centre, query camera frame
+    bbox: Detection  # query box, query pixels
+    ref_bbox: Detection  # reference box, reference pixels
+    confidence: float  # in [0, 1]
+    timings_ms: dict[str, float]  # detect, rotation, total
+    model: dict[str, Any]  # rotation, weights, sha256, detector
+    K: np.ndarray  # (3,3) query intrinsics used
+    K_ref: np.ndarray  # (3,3) reference intrinsics used
+    ref_rotation: np.ndarray | None = None  # (3,3) R_r as given
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def angle_deg(self) -> float:
+        """Rotation angle of ``delta_R``, degrees."""
+        R = torch.as_tensor(self.delta_R, dtype=torch.float64)
+        return float(geodesic_angle_deg(R, torch.eye(3, dtype=torch.float64)))
+
+    def to_dict(self) -> dict:
+        """The contract's result JSON object."""
+        q = matrix_to_quaternion(torch.as_tensor(self.delta_R, dtype=torch.float64)).numpy()
+        t = self.translation
+        return {
+            "id": self.id,
+            "ref": self.ref,
+            "query": self.query,
+            "rotation": {
+                "matrix": _floats(self.delta_R),
+                "quaternion_xyzw": _floats(q),
+                "angle_deg": self.angle_deg,
+                "query_rotation": None if self.query_rotation is None else _floats(self.query_rotation),
+            },
+            "translation": {
+                "direction": _floats(t.direction),
+                "vector": None if t.vector is None else _floats(t.vector),
+                "depth": t.depth,
+                "center_px": [float(c) for c in t.center_px],
+            },
+            "bbox": self.bbox.to_dict(),
+            "ref_bbox": self.ref_bbox.to_dict(),
+            "confidence": float(min(max(self.confidence, 0.0), 1.0)),
+            "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
+            "model": dict(self.model),
+            "warnings": list(self.warnings),
+            "error": None,
+            "K": _floats(self.K),
+            "K_ref": _floats(self.K_ref),
+            "ref_rotation": None if self.ref_rotation is None else _floats(self.ref_rotation),
+        }
+
+
+def _image(x: ImageLike, what: str) -> tuple[np.ndarray, str]:
+    if isinstance(x, np.ndarray):
+        if x.ndim != 3 or x.shape[2] != 3 or x.dtype != np.uint8:
+            raise InputError(f"{what}: expected an (H, W, 3) uint8 RGB array, got {x.shape} {x.dtype}")
+        return x, "<array>"
+    return load_image(x), str(x)
+
+
+class Estimator:
+    """Detect, crop, estimate rotation and translation for (reference, query) pairs.
+
+    Build with :meth:`from_pretrained`; call with two images (paths or
+    ``(H, W, 3)`` uint8 RGB arrays).
+    """
+
+    def __init__(self, config: EstimatorConfig, rotation_backend: RotationBackend) -> None:
+        self.config = config
+        self.rotation = rotation_backend
+        self._detectors: dict[str, Any] = {}
+
+    @classmethod
+    def from_pretrained(
+        cls, weights: str | None = None, config: EstimatorConfig | None = None, **overrides: Any
+    ) -> Estimator:
+        """Make an estimator; ``overrides`` replace fields of ``config`` (e.g. ``rotation="matching"``).
+
+        Raises:
+            ValueError: an unknown backend name (the message lists valid names).
+            WeightsError: weights missing, corrupt or unsafe.
+        """
+        config = replace(config or EstimatorConfig(), **overrides)
+        if weights is not None:
+            config = replace(config, weights=weights)
+        backend = get_rotation_backend(config.rotation, weights=config.weights, device=config.device)
+        est = cls(config, backend)
+        for name in {config.default_detector, config.detector} - {None}:
+            est._detector(name)  # fail early on unknown names
+        return est
+
+    def _detector(self, name: str):
+        if name not in self._detectors:
+            self._detectors[name] = get_detector(name)
+        return self._detectors[name]
+
+    def __call__(
+        self,
+        ref: ImageLike,
+        query: ImageLike,
+        *,
+        prompt: str | None = None,
+        K: Any = None,
+        K_ref: Any = None,
+        bbox: Any = None,
+        ref_bbox: Any = None,
+        ref_rotation: Any = None,
+        ref_depth: float | None = None,
+        id: str = "pair",
+    ) -> PoseResult:
+        """Estimate the pose of the object in ``query`` relative to ``ref``.
+
+        Args:
+            ref, query: image paths or ``(H, W, 3)`` uint8 RGB arrays.
+            prompt: text naming the object (for text-prompted detectors).
+            K, K_ref: intrinsics in any form :func:`dvmcli.io.parse_K` accepts;
+                default focal ``max(w, h)`` at the image centre (with a warning).
+            bbox, ref_bbox: ``x0,y0,x1,y1`` pixels; missing query box: detect;
+                missing reference box: the reference is an object-centred crop.
+            ref_rotation: ``(3, 3)`` R_r (object -> reference camera), to report R_q.
+            ref_depth: reference object depth (any unit) for a metric translation.
+        """
+        t0 = time.perf_counter()
+        warnings: list[str] = []
+        ref_img, ref_name = _image(ref, "reference")
+        q_img, q_name = _image(query, "query")
+        qh, qw = q_img.shape[:2]
+        rh, rw = ref_img.shape[:2]
+        if prompt is not None and not str(prompt).strip():
+            raise InputError("prompt is empty; give a short description of the object or leave it out")
+        Kq = parse_K(K, what="K") if K is not None else None
+        Kr = parse_K(K_ref, what="K_ref") if K_ref is not None else None
+        if Kq is None:
+            Kq = default_K(qw, qh)
+            warnings.append(f"no K for the query: assumed focal {Kq[0, 0]:g} px at the image centre")
+        if Kr is None:
+            if K is not None and (rw, rh) == (qw, qh):
+                Kr = Kq
+            else:
+                Kr = default_K(rw, rh)
+                warnings.append(f"no K for the reference: assumed focal {Kr[0, 0]:g} px at the image centre")
+        R_r = parse_rotation(ref_rotation) if ref_rotation is not None else None
+        if ref_depth is not None and not (np.isfinite(ref_depth) and ref_depth > 0):
+            raise InputError(f"ref_depth must be a positive number, got {ref_depth}")
+
+        # Detection: the query box, then the reference box.
+        td = time.perf_counter()
+        if bbox is not None:
+            box = self._detector("given")(q_img, box=parse_box(bbox, "bbox"))
+        else:
+            name = self.config.detector or self.config.default_detector
+            box = self._detector(name)(q_img, prompt=prompt, reference=ref_img)
+        if ref_bbox is not None:
+            rbox_xyxy = check_box_in_image(parse_box(ref_bbox, "ref_bbox"), rw, rh, "ref_bbox")
+            rbox = Detection(rbox_xyxy, 1.0, None, "given")
+        else:
+            rbox = self._detector("full-image")(ref_img)
+        detect_ms = (time.perf_counter() - td) * 1e3
+        if box.source == "full-image":
+            warnings.append("no query box: the whole query image was used as the object crop")
+
+        # Crops and rotation.
+        tr = time.perf_counter()
+        size = self.rotation.input_size
+        s = self.config.crop_scale
+        ref_crop, ref_cp = crop_square(ref_img, rbox.xyxy, size, s)
+        q_crop, q_cp = crop_square(q_img, box.xyxy, size, s)
+        est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(Kr), q_cp.crop_K(Kq))
+        rotation_ms = (time.perf_counter() - tr) * 1e3
+        warnings.extend(est.warnings)
+        dR = np.asarray(est.delta_R, dtype=np.float64)
+        confidence = float(est.confidence) if np.isfinite(est.confidence) else 0.0
+        if not np.all(np.isfinite(dR)):
+            dR, confidence = np.eye(3), 0.0
+            warnings.append("rotation backend returned non-finite values; identity reported")
+
+        trans = estimate_translation(box.xyxy, Kq, rbox.xyxy, Kr, ref_depth)
+        if ref_depth is not None and box.source == "full-image":
+            warnings.append("depth from box ratio is unreliable without a query box")
+        total_ms = (time.perf_counter() - t0) * 1e3
+        model = {
+            "rotation": self.rotation.name,
+            "weights": self.rotation.weights_name,
+            "sha256": self.rotation.sha256,
+            "detector": box.source if box.source != "detector" else (self.config.detector or self.config.default_detector),
+        }
+        return PoseResult(
+            id=str(id), ref=ref_name, query=q_name, delta_R=dR,
+            query_rotation=None if R_r is None else dR @ R_r,
+            translation=trans, bbox=box, ref_bbox=rbox, confidence=confidence,
+            timings_ms={"detect": detect_ms, "rotation": rotation_ms, "total": total_ms},
+            model=model, K=Kq, K_ref=Kr, ref_rotation=R_r, warnings=tuple(warnings),
+        )  # fmt: skip

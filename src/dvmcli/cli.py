@@ -1,0 +1,352 @@
+"""The `dvm` command line: a thin Click layer over :mod:`dvmcli.api`.
+
+Exit codes (CONTRACT.md): 0 all good; 1 some batch items failed (the others
+are still written); 2 bad usage or bad input. Errors are one line on stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import click
+
+from dvmcli import __version__
+from dvmcli.errors import DvmError, InputError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        console=_console(), transient=False,
+    )  # fmt: skip
+
+
+def estimation_options(f):
+    """Options shared by `estimate` and `batch`."""
+    opts = [
+        click.option("--weights", default=None, help="Weights of a learned rotation backend: path or bundled name."),
+        click.option("--detector", default=None, help="Detector backend (default: 'given' with --bbox, else full-image)."),
+        click.option("--rotation", "rotation", default="matching", show_default=True, help="Rotation backend."),
+        click.option("--device", default="cpu", show_default=True, type=click.Choice(["cpu", "cuda"])),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _estimator(weights, detector, rotation, device):
+    from dvmcli.api import Estimator
+
+    return Estimator.from_pretrained(weights=weights, rotation=rotation, detector=detector, device=device)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="dvm")
+@click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool) -> None:
+    """Relative pose of an unseen object from one reference photo (DVMNet++)."""
+    ctx.obj = {"debug": debug}
+
+
+# ---------------------------------------------------------------- estimate
+@cli.command()
+@click.argument("ref", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("query", type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--prompt", default=None, help="Text naming the object, e.g. 'red mug'.")
+@click.option("--K", "K", default=None, help="Query intrinsics: JSON file or 'fx,fy,cx,cy'.")
+@click.option("--K-ref", "K_ref", default=None, help="Reference intrinsics (default: --K if same size).")
+@click.option("--bbox", default=None, help="Query box x0,y0,x1,y1 in pixels (skips detection).")
+@click.option("--ref-bbox", default=None, help="Reference box x0,y0,x1,y1 (default: whole image).")
+@click.option("--ref-rotation", default=None, help="JSON file with R_r (3x3), to report R_q.")
+@click.option("--ref-depth", type=float, default=None, help="Reference object depth (metres).")
+@estimation_options
+@click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Write the result JSON here instead of stdout.")  # fmt: skip
+@click.option("--overlay", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Also write a PNG overlay with the box and axes.")  # fmt: skip
+def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, ref_depth,
+             weights, detector, rotation, device, output, overlay) -> None:  # fmt: skip
+    """Estimate the pose of the object in QUERY relative to REF."""
+    from dvmcli.io.results import atomic_write_text, validate_result
+
+    est = _estimator(weights, detector, rotation, device)
+    res = est(ref, query, prompt=prompt, K=K, K_ref=K_ref, bbox=bbox, ref_bbox=ref_bbox,
+              ref_rotation=ref_rotation, ref_depth=ref_depth, id=Path(query).stem)  # fmt: skip
+    d = res.to_dict()
+    validate_result(d)
+    text = json.dumps(d, indent=2, allow_nan=False)
+    if output is None:
+        click.echo(text)
+    else:
+        atomic_write_text(output, text + "\n")
+        _console().print(f"wrote {output}")
+    if overlay is not None:
+        from dvmcli.viz import render_result, save_png
+
+        save_png(overlay, render_result(d))
+        _console().print(f"wrote {overlay}")
+    for w in res.warnings:
+        _console().print(f"[yellow]warning:[/] {w}", highlight=False)
+
+
+# ------------------------------------------------------------------- batch
+def _safe_name(pid: str) -> str:
+    """A file name from an id that cannot leave its folder."""
+    s = re.sub(r"[^A-Za-z0-9._-]+", "_", pid).strip("._") or "item"
+    return s[:120]
+
+
+def _folder_items(ref: Path, qdir: Path, common: dict) -> Iterator[tuple[str, dict | InputError]]:
+    files = sorted(p for p in qdir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {qdir}")
+    for p in files:
+        yield str(p.relative_to(qdir).with_suffix("")), {"ref": ref, "query": p, **common}
+
+
+def _pairs_items(pairs: Path) -> Iterator[tuple[str, dict | InputError, str | None, str | None]]:
+    from dvmcli.io.pairs import read_pairs
+
+    for lineno, spec, raw_id in read_pairs(pairs):
+        if isinstance(spec, InputError):
+            yield raw_id or f"line-{lineno}", spec
+            continue
+        yield spec.id, {
+            "ref": spec.ref, "query": spec.query, "prompt": spec.prompt, "K": spec.K,
+            "K_ref": spec.K_ref, "bbox": spec.bbox, "ref_bbox": spec.ref_bbox,
+            "ref_rotation": spec.ref_rotation, "ref_depth": spec.ref_depth,
+        }  # fmt: skip
+
+
+def _done_ids(out: Path) -> set[str]:
+    """Ids already in an output file; a torn last line is cut off first."""
+    if not out.exists():
+        return set()
+    data = out.read_bytes()
+    cut = data.rfind(b"\n") + 1
+    if cut < len(data):
+        with open(out, "r+b") as fh:
+            fh.truncate(cut)
+    ids = set()
+    for line in data[:cut].decode("utf-8", errors="replace").splitlines():
+        try:
+            ids.add(str(json.loads(line)["id"]))
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    return ids
+
+
+@cli.command()
+@click.argument("ref", required=False, type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("query_dir", required=False, type=click.Path(path_type=Path, file_okay=False))
+@click.option("--pairs", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Pairs file (JSONL), instead of REF QUERY_DIR.")  # fmt: skip
+@click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="Results, one JSON line per pair.")  # fmt: skip
+@click.option("--overlays", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Folder for one overlay PNG per pair.")  # fmt: skip
+@click.option("--resume", is_flag=True, help="Skip ids already in the output file and append.")
+@click.option("--prompt", default=None, help="Folder mode: text naming the object.")
+@click.option("--K", "K", default=None, help="Folder mode: query intrinsics.")
+@click.option("--K-ref", "K_ref", default=None, help="Folder mode: reference intrinsics.")
+@click.option("--ref-bbox", default=None, help="Folder mode: reference box.")
+@click.option("--ref-rotation", default=None, help="Folder mode: JSON file with R_r.")
+@click.option("--ref-depth", type=float, default=None, help="Folder mode: reference depth.")
+@estimation_options
+def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref_bbox,
+          ref_rotation, ref_depth, weights, detector, rotation, device) -> None:  # fmt: skip
+    """Estimate many pairs: a pairs file (--pairs) or REF and a folder of queries."""
+    from dvmcli.io.intrinsics import parse_K
+    from dvmcli.io.pairs import parse_box, parse_rotation
+    from dvmcli.io.results import append_jsonl, validate_result
+
+    if (pairs is None) == (ref is None or query_dir is None):
+        raise click.UsageError("give either --pairs PAIRS.jsonl or REF QUERY_DIR (not both)")
+    if pairs is not None:
+        items = list(_pairs_items(pairs))
+    else:
+        if not ref.is_file():
+            raise InputError(f"reference image not found: {ref}")
+        if not query_dir.is_dir():
+            raise InputError(f"query folder not found: {query_dir}")
+        common = {
+            "prompt": prompt,
+            "K": parse_K(K) if K else None,
+            "K_ref": parse_K(K_ref, what="K_ref") if K_ref else None,
+            "ref_bbox": parse_box(ref_bbox, "ref_bbox") if ref_bbox else None,
+            "ref_rotation": parse_rotation(ref_rotation) if ref_rotation else None,
+            "ref_depth": ref_depth,
+        }
+        items = list(_folder_items(ref, query_dir, common))
+    est = _estimator(weights, detector, rotation, device)
+    done = _done_ids(output) if resume else set()
+    if not resume and output.exists():
+        output.unlink()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    seen: set[str] = set(done)
+    n_fail = n_ok = n_skip = 0
+    console = _console()
+    with open(output, "a", encoding="utf-8") as fh, _progress() as progress:
+        task = progress.add_task("pairs", total=len(items))
+        for pid, item in items:
+            if pid in done:
+                n_skip += 1
+                progress.advance(task)
+                continue
+            base = {"id": pid, "ref": None, "query": None}
+            if isinstance(item, dict):
+                base.update(ref=str(item["ref"]), query=str(item["query"]))
+            try:
+                if pid in seen:
+                    raise InputError(f"duplicate id {pid!r}")
+                seen.add(pid)
+                if isinstance(item, InputError):
+                    raise item
+                res = est(id=pid, **item).to_dict()
+                validate_result(res)
+                append_jsonl(fh, res)
+                n_ok += 1
+                if overlays is not None:
+                    from dvmcli.viz import render_result, save_png
+
+                    save_png(overlays / f"{_safe_name(pid)}.png", render_result(res))
+            except (DvmError, ValueError, OSError) as exc:
+                n_fail += 1
+                msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                append_jsonl(fh, {**base, "error": msg})
+                console.print(f"[red]failed[/] {pid}: {msg}", highlight=False, markup=True)
+            progress.advance(task)
+    console.print(f"{n_ok} ok, {n_fail} failed, {n_skip} skipped (already done) -> {output}")
+    if n_fail:
+        click.get_current_context().exit(1)
+
+
+# --------------------------------------------------------------------- viz
+@cli.command()
+@click.argument("result", type=click.Path(path_type=Path, dir_okay=False, exists=True))
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="PNG (one result) or folder (several). Default: beside RESULT.")  # fmt: skip
+def viz(result: Path, output: Path | None) -> None:
+    """Draw overlays (box, axes, reference) from a result .json or .jsonl."""
+    from dvmcli.io.results import load_results
+    from dvmcli.viz import render_result, save_png
+
+    results = [r for r in load_results(result) if not r.get("error")]
+    if not results:
+        raise InputError(f"{result}: no successful results to draw")
+    base = result.resolve().parent
+    if len(results) == 1 and (output is None or output.suffix.lower() == ".png"):
+        out = output or result.with_suffix(".png")
+        save_png(out, render_result(results[0], base))
+        _console().print(f"wrote {out}")
+        return
+    folder = output or result.with_suffix("")
+    if folder.suffix.lower() == ".png":
+        raise InputError(f"{len(results)} results: give a folder, not a PNG file, with -o")
+    n = 0
+    for r in results:
+        save_png(folder / f"{_safe_name(str(r['id']))}.png", render_result(r, base))
+        n += 1
+    _console().print(f"wrote {n} overlays to {folder}")
+
+
+# -------------------------------------------------------------------- info
+@cli.command()
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def info(as_json: bool) -> None:
+    """Versions, backends and bundled weights."""
+    import platform
+
+    import cv2
+    import numpy
+    import torch
+
+    from dvmcli.detect import DETECTORS
+    from dvmcli.rotation import ROTATIONS, get_rotation_backend  # noqa: F401
+    from dvmcli.rotation import matching  # noqa: F401
+    from dvmcli.rotation.weights import bundled_weights, sha256_file
+
+    data = {
+        "dvmcli": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+        "opencv": cv2.__version__,
+        "cuda_available": torch.cuda.is_available(),
+        "rotation_backends": ROTATIONS.describe(),
+        "detectors": DETECTORS.describe(),
+        "weights": {n: {"path": str(p), "sha256": sha256_file(p)} for n, p in bundled_weights().items()},
+    }
+    if as_json:
+        click.echo(json.dumps(data, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    for k in ("dvmcli", "python", "torch", "numpy", "opencv", "cuda_available"):
+        con.print(f"[bold]{k}[/]: {data[k]}", highlight=False)
+    for title, key in (("rotation backends", "rotation_backends"), ("detectors", "detectors")):
+        t = Table(title=title)
+        t.add_column("name")
+        t.add_column("what")
+        for n, h in data[key].items():
+            t.add_row(n, h)
+        con.print(t)
+    t = Table(title="bundled weights")
+    t.add_column("name")
+    t.add_column("sha256")
+    t.add_column("path")
+    for n, w in data["weights"].items():
+        t.add_row(n, w["sha256"][:16], w["path"])
+    con.print(t if data["weights"] else "bundled weights: none")
+
+
+# -------------------------------------------------------------------- main
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return " ".join(text.split())
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: run the group, turning every expected failure into one line."""
+    args = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in args
+    try:
+        rv = cli.main(args=args, prog_name="dvm", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        click.echo(f"error: {_one_line(exc.format_message())}", err=True)
+        sys.exit(2 if exc.exit_code not in (0, 1) else exc.exit_code)
+    except click.exceptions.Abort:
+        click.echo("error: aborted", err=True)
+        sys.exit(130)
+    except (DvmError, ValueError, OSError) as exc:
+        if debug:
+            raise
+        click.echo(f"error: {_one_line(exc)}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        click.echo("error: interrupted", err=True)
+        sys.exit(130)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

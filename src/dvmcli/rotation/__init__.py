@@ -1,0 +1,51 @@
+"""Relative rotation between two object crops: a registry of backends.
+
+A backend is called as ``backend(ref_crop, query_crop, K_ref, K_query)`` with
+``(S, S, 3)`` uint8 RGB crops and the ``(3, 3)`` intrinsics of those crops, and
+returns a :class:`RotationEstimate` whose ``delta_R`` maps reference-camera
+coordinates to query-camera coordinates (``R_q = delta_R @ R_r``). Add a
+backend by decorating a factory with ``@ROTATIONS.register("name")``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from dvmcli.registry import Registry
+
+__all__ = ["ROTATIONS", "RotationBackend", "RotationEstimate", "get_rotation_backend"]
+
+
+@dataclass(frozen=True)
+class RotationEstimate:
+    """Output of a rotation backend for one pair."""
+
+    delta_R: np.ndarray  # (3,3) float64, reference camera -> query camera
+    confidence: float  # in [0, 1]; low means do not trust delta_R
+    warnings: tuple[str, ...] = field(default=())  # why the estimate may be poor
+
+
+class RotationBackend(Protocol):
+    name: str  # registry name
+    input_size: int  # side of the square crops it wants, pixels
+    weights_name: str | None  # weights it runs with, None for classical methods
+    sha256: str | None  # sha256 of the weights file
+
+    def __call__(
+        self, ref_crop: np.ndarray, query_crop: np.ndarray, K_ref: np.ndarray, K_query: np.ndarray
+    ) -> RotationEstimate: ...
+
+
+ROTATIONS: Registry[RotationBackend] = Registry("rotation")
+
+
+def get_rotation_backend(name: str, **kwargs) -> RotationBackend:
+    """Instantiate the rotation backend ``name`` (ValueError lists the valid names)."""
+    # Importing here registers the built-in backends without import-time cost
+    # for users of the registry alone.
+    from dvmcli.rotation import matching  # noqa: F401
+
+    return ROTATIONS.create(name, **kwargs)

@@ -1,0 +1,1 @@
+"""Synthetic data: a headless renderer (pybullet TinyRenderer), assets, object splits, datasets."""
