@@ -82,14 +82,14 @@ def cli(ctx: click.Context, debug: bool) -> None:
 def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, ref_depth,
              weights, detector, rotation, device, output, overlay) -> None:  # fmt: skip
     """Estimate the pose of the object in QUERY relative to REF."""
-    from dvmcli.io.results import atomic_write_text, validate_result
+    from dvmcli.io.results import atomic_write_text, pretty, validate_result
 
     est = _estimator(weights, detector, rotation, device)
     res = est(ref, query, prompt=prompt, K=K, K_ref=K_ref, bbox=bbox, ref_bbox=ref_bbox,
               ref_rotation=ref_rotation, ref_depth=ref_depth, id=Path(query).stem)  # fmt: skip
     d = res.to_dict()
     validate_result(d)
-    text = json.dumps(d, indent=2, allow_nan=False)
+    text = pretty(d)
     if output is None:
         click.echo(text)
     else:

@@ -60,9 +60,12 @@ def _panel(img: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, floa
 
 
 def _text(img, text, org, scale, colour=(255, 255, 255)) -> None:
-    th = max(1, round(scale * 2))
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), th + 2, cv2.LINE_AA)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, th, cv2.LINE_AA)
+    """Text on a darkened band, legible on any background."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x, y = org
+    x0, y0, x1, y1 = max(x - 3, 0), max(y - h - 4, 0), min(x + w + 3, img.shape[1]), min(y + base + 2, img.shape[0])
+    img[y0:y1, x0:x1] = (img[y0:y1, x0:x1] * 0.35).astype(np.uint8)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
 def _object_axes(panel, K, R, box, thickness) -> None:
@@ -105,10 +108,10 @@ def draw_overlay(
     for line in lines:
         _text(canvas, line, (10, y), fs)
         y += 24
-    x = max(10, canvas.shape[1] - 110)
+    x = max(10, canvas.shape[1] - 140)
     for i, name in enumerate("xyz"):
-        cv2.line(canvas, (x + 40 * i, 44), (x + 40 * i + 18, 44), AXIS_COLOURS[i], 4, cv2.LINE_AA)
-        _text(canvas, name, (x + 40 * i + 20, 50), fs, AXIS_COLOURS[i])
+        cv2.line(canvas, (x + 44 * i, 44), (x + 44 * i + 16, 44), AXIS_COLOURS[i], 4, cv2.LINE_AA)
+        _text(canvas, name, (x + 44 * i + 22, 50), fs, AXIS_COLOURS[i])
     return canvas
 
 

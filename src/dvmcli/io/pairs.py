@@ -65,7 +65,8 @@ def parse_rotation(value: Any, base_dir: Path | None = None, what: str = "ref_ro
         if base_dir is not None and not path.is_absolute():
             path = base_dir / path
         if not path.is_file():
-            raise InputError(f"{what}: file not found: {path}")
+            if not path.exists() or path.is_dir():
+                raise InputError(f"{what}: file not found: {path}")
         try:
             obj = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import tempfile
 from functools import cache
 from importlib import resources
@@ -19,6 +20,7 @@ __all__ = [
     "atomic_write_text",
     "dumps",
     "load_results",
+    "pretty",
     "result_schema",
     "validate_result",
 ]
@@ -66,6 +68,13 @@ def validate_result(obj: dict) -> None:
 def dumps(obj: Any) -> str:
     """Compact, deterministic JSON (key order as built, no NaN allowed)."""
     return json.dumps(obj, allow_nan=False, separators=(", ", ": "))
+
+
+def pretty(obj: Any) -> str:
+    """Indented JSON with every list of numbers kept on one line (readable matrices)."""
+    text = json.dumps(obj, indent=2, allow_nan=False)
+    # Collapse innermost arrays (no nested brackets or objects inside).
+    return re.sub(r"\[\s*([^\[\]{}]*?)\s*\]", lambda m: "[" + re.sub(r"\s*\n\s*", " ", m.group(1)) + "]", text)
 
 
 def append_jsonl(fh: IO[str], obj: dict) -> None:

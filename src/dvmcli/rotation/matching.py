@@ -39,7 +39,8 @@ class FeatureMatching:
 
     def _detect(self, gray: np.ndarray):
         if self.features == "sift":
-            det = cv2.SIFT_create(nfeatures=2000)
+            # A low contrast threshold: object crops are small and often weakly textured.
+            det = cv2.SIFT_create(nfeatures=2000, contrastThreshold=0.01)
         else:
             det = cv2.ORB_create(nfeatures=3000)
         return det.detectAndCompute(gray, None)
@@ -64,12 +65,16 @@ class FeatureMatching:
         n2 = cv2.undistortPoints(p2[:, None], K_query, None)[:, 0]
         f = 0.5 * (K_ref[0, 0] + K_query[0, 0])
         cv2.setRNGSeed(self.seed)
-        E, mask = cv2.findEssentialMat(
-            n1, n2, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=self.ransac_px / f
-        )
-        if E is None or E.shape != (3, 3) or mask is None:
-            return RotationEstimate(identity, 0.0, ("essential matrix estimation failed",))
-        n_in, R, _, _ = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.copy())
+        try:
+            E, mask = cv2.findEssentialMat(
+                n1, n2, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=self.ransac_px / f
+            )
+            if E is None or E.shape != (3, 3) or mask is None:
+                raise cv2.error("no essential matrix")
+            n_in, R, _, _ = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.copy())
+        except cv2.error:
+            # Degenerate configurations (planar, tiny motion) make the solver fail.
+            return RotationEstimate(identity, 0.0, ("essential matrix estimation failed; rotation unknown",))
         inliers = int(mask.sum())
         if inliers < MIN_INLIERS or not np.all(np.isfinite(R)):
             return RotationEstimate(identity, 0.0, (f"only {inliers} RANSAC inliers; rotation unknown",))

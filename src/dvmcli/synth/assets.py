@@ -9,6 +9,7 @@ UVs (its own where it has them, else a spherical projection).
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,10 +21,11 @@ __all__ = ["MeshAsset", "load_obj", "named_meshes", "normalise_mesh", "object_sp
 NAMED = {
     "duck": ("duck.obj", "duckCM.png"),
     "soccerball": ("soccerball.obj", None),
-    "torus": ("torus/torus.obj", None),
-    "cube-toy": ("toys/cube.obj", None),
-    "cylinder-toy": ("toys/cylinder.obj", None),
-    "prism-toy": ("toys/prism.obj", None),
+    "torus": ("torus/torus_textured.obj", None),
+    "domino": ("domino/domino.obj", "domino/domino.jpg"),
+    "jenga": ("jenga/jenga.obj", "jenga/jenga.png"),
+    "lego": ("lego/lego.obj", None),
+    "table": ("table_square/table.obj", None),
     "teddy": ("teddy2_VHACD_CHs.obj", None),
     "bunny": ("bunny.obj", None),
     "mug": ("objects/mug.obj", None),
@@ -101,7 +103,7 @@ def normalise_mesh(src: Path, dst: Path) -> np.ndarray | None:
         for f, t in zip(F, FT, strict=True)
     ]
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_suffix(".tmp")
+    tmp = dst.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(dst)
     return V[used].astype(np.float32)

@@ -69,11 +69,13 @@ class Renderer:
         except Exception:
             pass
 
-    def body(self, obj_path: Path) -> int:
-        key = str(obj_path)
+    def body(self, obj_path: Path, scale: float = 1.0) -> int:
+        key = f"{obj_path}@{scale:g}"
         if key not in self._bodies:
             p = self._p
-            vis = p.createVisualShape(p.GEOM_MESH, fileName=key, meshScale=[1, 1, 1], physicsClientId=self.cid)
+            vis = p.createVisualShape(
+                p.GEOM_MESH, fileName=str(obj_path), meshScale=[scale] * 3, physicsClientId=self.cid
+            )
             if vis < 0:
                 raise RuntimeError(f"pybullet could not load mesh {obj_path}")
             self._bodies[key] = p.createMultiBody(
@@ -95,16 +97,16 @@ class Renderer:
         height: int,
         light: Light = Light(),
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Render objects, each ``{"mesh": Path, "R": (3,3), "t": (3,), "scale": 1,
-        "rgba": (4,), "texture": Path | None}`` (scale must be 1: meshes have radius 1,
-        so set the size through the depth). Returns ``(H, W, 3)`` uint8 RGB and
+        """Render objects, each ``{"mesh": Path, "R": (3,3), "t": (3,), "scale": float,
+        "rgba": (4,), "texture": Path | None}`` (each scale used makes one more body,
+        so vary an object's size through its depth instead). Returns ``(H, W, 3)`` uint8 RGB and
         ``(H, W)`` int32 instance labels (-1 background, i for objects[i])."""
         from scipy.spatial.transform import Rotation
 
         p = self._p
         ids = []
         for ob in objects:
-            b = self.body(ob["mesh"])
+            b = self.body(ob["mesh"], ob.get("scale", 1.0))
             q = Rotation.from_matrix(np.asarray(ob["R"], dtype=np.float64)).as_quat()  # xyzw
             p.resetBasePositionAndOrientation(b, list(map(float, ob["t"])), q.tolist(), physicsClientId=self.cid)
             kw = {"rgbaColor": list(ob.get("rgba", (1, 1, 1, 1)))}

@@ -1,0 +1,379 @@
+"""`dvm synth`: object-centred views and cluttered scenes with exact ground truth.
+
+Layout of ``OUT_DIR``::
+
+    meta.json            arguments, split, objects, counts, timing
+    views.jsonl          one line per view: object, image, mask, R, t, K, bbox
+    views/<obj>/NNN.png  rendered view;  views/<obj>/NNN_mask.png  object mask
+    pairs.jsonl, gt.jsonl  CONTRACT pairs (views of one object) and their truth
+    scenes.jsonl, scenes/NNNN.png  cluttered scenes for the detector (boxes, prompts)
+    assets/              normalised meshes and textures (a cache)
+
+Views follow a camera orbit around each object, as in CO3D captures: the
+object->camera rotation is ``R = Rz(roll) Rx(elevation) Ry(azimuth) R0`` with
+``R0`` a random base orientation per object. Every task is seeded from
+``(seed, task)``, so the output does not depend on how work is split over
+processes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from dvmcli.synth.assets import MeshAsset, named_meshes, object_split, procedural_meshes
+from dvmcli.synth.render import Light, Renderer
+
+__all__ = ["SynthConfig", "colour_name", "make_backgrounds", "make_textures", "synthesise"]
+
+BASIC_COLOURS = {  # name -> RGB in [0, 1]; a small table users say in prompts
+    "red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.2), "blue": (0.1, 0.25, 0.85),
+    "yellow": (0.95, 0.85, 0.1), "orange": (0.95, 0.5, 0.05), "purple": (0.55, 0.15, 0.7),
+    "pink": (0.95, 0.5, 0.7), "brown": (0.5, 0.3, 0.12), "white": (0.95, 0.95, 0.95),
+    "grey": (0.5, 0.5, 0.5), "black": (0.12, 0.12, 0.12), "cyan": (0.1, 0.8, 0.85),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What `dvm synth` renders."""
+
+    split: str = "train"  # object split: "train" or "test" (never share an object)
+    objects: int = 50  # number of objects drawn from the split
+    views: int = 8  # orbit views per object
+    pairs_per_object: int = 8  # (ref, query) pairs per object in pairs.jsonl
+    size: int = 128  # image side, pixels (square images)
+    scenes: int = 0  # cluttered detector scenes
+    seed: int = 0  # everything follows from this
+    workers: int = 2  # processes
+    max_elevation_deg: float = 40.0  # orbit elevation range is +- this
+    roll_deg: float = 10.0  # std of the camera roll
+    occluders: bool = True  # sometimes put a distractor in front of the object
+
+
+def colour_name(rgb) -> str:
+    """Nearest name in :data:`BASIC_COLOURS` for an RGB in [0, 1]."""
+    c = np.asarray(rgb[:3], dtype=np.float64)
+    return min(BASIC_COLOURS, key=lambda n: float(np.sum((np.asarray(BASIC_COLOURS[n]) - c) ** 2)))
+
+
+def make_textures(folder: Path, n: int, seed: int, size: int = 128) -> list[Path]:
+    """Procedural textures: stripes, checks, blobs and noise in random colours."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    out = []
+    yy, xx = np.mgrid[0:size, 0:size] / size
+    for i in range(n):
+        path = folder / f"tex{i:03d}.png"
+        out.append(path)
+        if path.exists():
+            continue
+        c1, c2 = rng.uniform(0, 1, 3), rng.uniform(0, 1, 3)
+        kind = i % 4
+        f = rng.uniform(2, 10)
+        th = rng.uniform(0, np.pi)
+        u = xx * np.cos(th) + yy * np.sin(th)
+        if kind == 0:
+            t = (np.sin(2 * np.pi * f * u) > 0).astype(float)
+        elif kind == 1:
+            t = ((np.floor(xx * f) + np.floor(yy * f)) % 2).astype(float)
+        elif kind == 2:
+            t = np.zeros((size, size))
+            for _ in range(12):
+                cx, cy, r = rng.uniform(0, 1), rng.uniform(0, 1), rng.uniform(0.03, 0.15)
+                t = np.maximum(t, ((xx - cx) ** 2 + (yy - cy) ** 2 < r * r).astype(float))
+        else:
+            small = rng.uniform(0, 1, (8, 8))
+            t = np.asarray(Image.fromarray((small * 255).astype(np.uint8)).resize((size, size), Image.BICUBIC)) / 255
+        img = (c1[None, None] * t[..., None] + c2[None, None] * (1 - t[..., None])) * 255
+        Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(path)
+    return out
+
+
+def make_backgrounds(n: int, size: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Procedural backgrounds (gradients, noise, rectangles), ``(size, size, 3)`` uint8."""
+    out = []
+    yy, xx = np.mgrid[0:size, 0:size] / size
+    for _ in range(n):
+        a, b = rng.uniform(0, 1, 3), rng.uniform(0, 1, 3)
+        th = rng.uniform(0, 2 * np.pi)
+        g = (xx * np.cos(th) + yy * np.sin(th) + 1.5) / 3.0
+        img = a[None, None] * g[..., None] + b[None, None] * (1 - g[..., None])
+        small = rng.normal(0, 0.08, (16, 16, 3))
+        img += np.asarray(Image.fromarray(((small + 0.5).clip(0, 1) * 255).astype(np.uint8)).resize((size, size), Image.BICUBIC)) / 255 - 0.5  # noqa: E501
+        for _ in range(rng.integers(0, 5)):
+            x0, y0 = rng.uniform(0, 1, 2)
+            w, h = rng.uniform(0.05, 0.4, 2)
+            img[(xx > x0) & (xx < x0 + w) & (yy > y0) & (yy < y0 + h)] = rng.uniform(0, 1, 3)
+        out.append((np.clip(img, 0, 1) * 255).astype(np.uint8))
+    return out
+
+
+def _rx(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rz(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniform rotation (normalised Gaussian quaternion)."""
+    from scipy.spatial.transform import Rotation
+
+    q = rng.normal(size=4)
+    return Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+
+
+def random_K(rng: np.random.Generator, size: int) -> np.ndarray:
+    f = size * rng.uniform(0.9, 1.8)
+    c = size / 2 + rng.normal(0, size * 0.01, 2)
+    return np.array([[f, 0, c[0]], [0, f * rng.uniform(0.98, 1.02), c[1]], [0, 0, 1]])
+
+
+def random_light(rng: np.random.Generator) -> Light:
+    d = rng.normal(size=3)
+    d[2] = -abs(d[2])  # light from the camera side, mostly
+    return Light(
+        direction=tuple(float(v) for v in d / np.linalg.norm(d)),
+        colour=tuple(float(v) for v in rng.uniform(0.8, 1.0, 3)),
+        ambient=float(rng.uniform(0.3, 0.7)), diffuse=float(rng.uniform(0.3, 0.8)),
+        specular=float(rng.uniform(0.0, 0.3)),
+    )  # fmt: skip
+
+
+def place(rng: np.random.Generator, K: np.ndarray, size: int, frac=(0.3, 0.6), offset=0.12) -> np.ndarray:
+    """Translation ``(3,)`` putting a radius-1 object at a random depth and pixel."""
+    radius_px = size * rng.uniform(*frac) / 2
+    depth = K[0, 0] / radius_px
+    uv = np.array([size / 2, size / 2]) + rng.uniform(-offset, offset, 2) * size
+    ray = np.linalg.solve(K, np.array([uv[0], uv[1], 1.0]))
+    return ray * depth
+
+
+def _box(mask: np.ndarray) -> list[float] | None:
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    return [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+
+
+def _composite(rgb: np.ndarray, labels: np.ndarray, bg: np.ndarray) -> np.ndarray:
+    out = bg.copy()
+    fg = labels >= 0
+    out[fg] = rgb[fg]
+    return out
+
+
+class _Worker:
+    """Per-process state: a renderer, assets, textures."""
+
+    def __init__(self, out: Path, cfg: SynthConfig, assets: dict):
+        self.out, self.cfg = out, cfg
+        self.objects, self.textures, self.distractors = assets["objects"], assets["textures"], assets["distractors"]
+        self.r = Renderer()
+
+    def appearance(self, rng: np.random.Generator, asset: MeshAsset) -> dict:
+        if asset.texture is not None and rng.uniform() < 0.8:
+            return {"texture": asset.texture, "rgba": (1, 1, 1, 1)}
+        name = rng.choice(list(BASIC_COLOURS))
+        base = np.clip(np.asarray(BASIC_COLOURS[name]) + rng.normal(0, 0.05, 3), 0, 1)
+        tex = self.textures[rng.integers(len(self.textures))] if rng.uniform() < 0.6 else None
+        return {"texture": tex, "rgba": (*base.tolist(), 1.0), "colour": str(name)}
+
+    def views(self, task: int) -> list[dict]:
+        cfg, size = self.cfg, self.cfg.size
+        rng = np.random.default_rng([cfg.seed, 1, task])
+        asset = self.objects[task]
+        look = self.appearance(rng, asset)
+        R0 = random_rotation(rng)
+        folder = self.out / "views" / asset.name
+        folder.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for v in range(cfg.views):
+            az = rng.uniform(0, 2 * np.pi)
+            el = np.deg2rad(rng.uniform(-cfg.max_elevation_deg, cfg.max_elevation_deg))
+            roll = np.deg2rad(rng.normal(0, cfg.roll_deg))
+            R = _rz(roll) @ _rx(el) @ _ry(az) @ R0
+            K = random_K(rng, size)
+            t = place(rng, K, size)
+            obs = [{"mesh": asset.obj_path, "R": R, "t": t, **look}]
+            if cfg.occluders and rng.uniform() < 0.25:
+                d = self.distractors[rng.integers(len(self.distractors))]
+                # In front of the object, off to one side, small: a partial occluder.
+                s = rng.uniform(0.6, 0.8)
+                side = rng.uniform(-1, 1, 2) * 0.9 * s
+                tt = t * s + np.array([side[0], side[1], 0.0])
+                obs.append({"mesh": d.obj_path, "R": random_rotation(rng), "t": tt, "scale": 0.35,
+                            **self.appearance(rng, d)})  # fmt: skip
+            rgb, labels = self.r.render(obs, K, size, size, random_light(rng))
+            mask = labels == 0
+            box = _box(mask)
+            if box is None or mask.sum() < 20:
+                continue
+            bg = make_backgrounds(1, size, rng)[0]
+            img = _composite(rgb, labels, bg)
+            name = f"{v:03d}"
+            Image.fromarray(img).save(folder / f"{name}.png")
+            Image.fromarray(mask.astype(np.uint8) * 255).save(folder / f"{name}_mask.png")
+            rows.append({
+                "object": asset.name, "view": v, "image": f"views/{asset.name}/{name}.png",
+                "mask": f"views/{asset.name}/{name}_mask.png", "R": R.tolist(), "t": t.tolist(),
+                "K": K.tolist(), "bbox": box, "colour": look.get("colour"),
+            })  # fmt: skip
+        return rows
+
+    def scene(self, task: int) -> dict:
+        cfg, size = self.cfg, self.cfg.size * 2
+        rng = np.random.default_rng([cfg.seed, 2, task])
+        K = random_K(rng, size)
+        n = int(rng.integers(2, 5))
+        picks = rng.choice(len(self.objects), size=min(n, len(self.objects)), replace=False)
+        obs, meta = [], []
+        for i in picks:
+            a = self.objects[int(i)]
+            look = self.appearance(rng, a)
+            t = place(rng, K, size, frac=(0.15, 0.3), offset=0.35)
+            obs.append({"mesh": a.obj_path, "R": random_rotation(rng), "t": t, **look})
+            colour = look.get("colour")
+            noun = a.name if not a.name.startswith("proc-") else "object"
+            meta.append({"object": a.name, "prompt": f"{colour} {noun}" if colour else noun})
+        rgb, labels = self.r.render(obs, K, size, size, random_light(rng))
+        img = _composite(rgb, labels, make_backgrounds(1, size, rng)[0])
+        path = self.out / "scenes" / f"{task:04d}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(img).save(path)
+        targets = []
+        for i, m in enumerate(meta):
+            box = _box(labels == i)
+            if box is not None:
+                targets.append({**m, "bbox": box, "R": obs[i]["R"].tolist(), "t": obs[i]["t"].tolist()})
+        return {"id": f"scene-{task:04d}", "image": f"scenes/{task:04d}.png", "K": K.tolist(), "targets": targets}
+
+
+_W: _Worker | None = None
+
+
+def _init(out: str, cfg_d: dict, assets: dict) -> None:
+    global _W
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _W = _Worker(Path(out), SynthConfig(**cfg_d), assets)
+
+
+def _run(job: tuple[str, int]):
+    kind, i = job
+    assert _W is not None
+    return kind, i, (_W.views(i) if kind == "views" else _W.scene(i))
+
+
+def select_objects(cfg: SynthConfig, cache: Path) -> list[MeshAsset]:
+    """``cfg.objects`` objects of the split, the same ones for the same seed."""
+    proc, named = object_split(cfg.split)
+    rng = np.random.default_rng([cfg.seed, 0])
+    order = rng.permutation(len(proc))
+    assets = named_meshes(named, cache) if named else []
+    for i in order:
+        if len(assets) >= cfg.objects:
+            break
+        assets += procedural_meshes([proc[int(i)]], cache)
+    return assets[: cfg.objects]
+
+
+def make_pairs(rows: list[dict], cfg: SynthConfig) -> tuple[list[dict], list[dict]]:
+    """Pairs of views of one object, with the contract's fields and their truth."""
+    by_obj: dict[str, list[dict]] = {}
+    for r in rows:
+        by_obj.setdefault(r["object"], []).append(r)
+    pairs, gts = [], []
+    for obj in sorted(by_obj):
+        views = by_obj[obj]
+        if len(views) < 2:
+            continue
+        rng = np.random.default_rng([cfg.seed, 3, sum(map(ord, obj))])
+        for k in range(cfg.pairs_per_object):
+            i, j = rng.choice(len(views), 2, replace=False)
+            a, b = views[int(i)], views[int(j)]
+            pid = f"{obj}-{k:02d}"
+            R_r, R_q = np.asarray(a["R"]), np.asarray(b["R"])
+            noun = obj if not obj.startswith("proc-") else "object"
+            prompt = f"{a['colour']} {noun}" if a.get("colour") else noun
+            pairs.append({
+                "id": pid, "ref": a["image"], "query": b["image"], "prompt": prompt,
+                "K": b["K"], "K_ref": a["K"], "bbox": b["bbox"], "ref_bbox": a["bbox"],
+                "ref_rotation": a["R"], "ref_depth": float(a["t"][2]),
+                "ref_mask": a["mask"], "query_mask": b["mask"], "object": obj,
+            })  # fmt: skip
+            gts.append({"id": pid, "R_delta": (R_q @ R_r.T).tolist(), "t_query": b["t"], "bbox": b["bbox"],
+                        "object": obj})  # fmt: skip
+    return pairs, gts
+
+
+def synthesise(out: Path, cfg: SynthConfig, progress=None) -> dict:
+    """Render ``cfg`` into ``out``; returns the summary also written to meta.json.
+
+    ``progress(n_done, n_total)`` is called as tasks finish.
+    """
+    import multiprocessing as mp
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    cache = out / "assets"
+    objects = select_objects(cfg, cache)
+    textures = make_textures(cache / "textures", 32, seed=cfg.seed + 7)
+    # Distractors come from the same split, so test scenes hold no training object.
+    proc, _ = object_split(cfg.split)
+    assets = {"objects": objects, "textures": textures, "distractors": procedural_meshes(proc[-40:], cache)}
+    jobs = [("views", i) for i in range(len(objects))] + [("scenes", i) for i in range(cfg.scenes)]
+    results: dict[tuple[str, int], object] = {}
+    if cfg.workers > 1 and len(jobs) > 1:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(cfg.workers, _init, (str(out), asdict(cfg), assets)) as pool:
+            for n, (kind, i, res) in enumerate(pool.imap_unordered(_run, jobs), 1):
+                results[(kind, i)] = res
+                if progress:
+                    progress(n, len(jobs))
+    else:
+        _init(str(out), asdict(cfg), assets)
+        for n, job in enumerate(jobs, 1):
+            kind, i, res = _run(job)
+            results[(kind, i)] = res
+            if progress:
+                progress(n, len(jobs))
+    rows = [r for i in range(len(objects)) for r in results[("views", i)]]
+    scenes = [results[("scenes", i)] for i in range(cfg.scenes)]
+    pairs, gts = make_pairs(rows, cfg)
+
+    def write(name, items):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text("".join(json.dumps(x) + "\n" for x in items))
+        tmp.replace(out / name)
+
+    write("views.jsonl", rows)
+    write("pairs.jsonl", pairs)
+    write("gt.jsonl", gts)
+    if cfg.scenes:
+        write("scenes.jsonl", scenes)
+    wall = time.perf_counter() - t0
+    n_img = len(rows) + len(scenes)
+    meta = {
+        "config": asdict(cfg), "objects": [a.name for a in objects], "views": len(rows),
+        "pairs": len(pairs), "scenes": len(scenes), "wall_s": round(wall, 2),
+        "images_per_s": round(n_img / wall, 1) if wall > 0 else None,
+    }  # fmt: skip
+    (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
