@@ -210,7 +210,7 @@ class _Worker:
             roll = np.deg2rad(rng.normal(0, cfg.roll_deg))
             R = _rz(roll) @ _rx(el) @ _ry(az) @ R0
             K = random_K(rng, size)
-            t = place(rng, K, size)
+            t = place(rng, K, size, frac=(0.45, 0.75), offset=0.1)
             obs = [{"mesh": asset.obj_path, "R": R, "t": t, **look}]
             if cfg.occluders and rng.uniform() < 0.25:
                 d = self.distractors[rng.integers(len(self.distractors))]
