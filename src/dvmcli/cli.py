@@ -54,7 +54,34 @@ def _estimator(weights, detector, rotation, device):
     return Estimator.from_pretrained(weights=weights, rotation=rotation, detector=detector, device=device)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class DvmGroup(click.Group):
+    """A group whose every expected failure ends as one line and the contract's exit code."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        args = list(sys.argv[1:] if args is None else args)
+        debug = "--debug" in args
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.Exit as exc:
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            click.echo(f"error: {_one_line(exc.format_message())}", err=True)
+            sys.exit(exc.exit_code if exc.exit_code in (1, 2) else 2)
+        except click.exceptions.Abort:
+            click.echo("error: aborted", err=True)
+            sys.exit(130)
+        except (DvmError, ValueError, OSError) as exc:
+            if debug:
+                raise
+            click.echo(f"error: {_one_line(exc)}", err=True)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            click.echo("error: interrupted", err=True)
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+@click.group(cls=DvmGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="dvm")
 @click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
 @click.pass_context
@@ -265,6 +292,107 @@ def viz(result: Path, output: Path | None) -> None:
     _console().print(f"wrote {n} overlays to {folder}")
 
 
+# ------------------------------------------------------------------- synth
+@cli.command()
+@click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.option("--split", type=click.Choice(["train", "test"]), default="train", show_default=True,
+              help="Object split; train and test never share an object.")  # fmt: skip
+@click.option("--objects", type=click.IntRange(1), default=50, show_default=True, help="Objects to render.")
+@click.option("--views", type=click.IntRange(2), default=8, show_default=True, help="Orbit views per object.")
+@click.option("--pairs-per-object", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--size", type=click.IntRange(32, 1024), default=128, show_default=True, help="Image side, px.")
+@click.option("--scenes", type=click.IntRange(0), default=0, show_default=True, help="Cluttered detector scenes.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes.")
+def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, workers) -> None:
+    """Render object-centred views and cluttered scenes with exact ground truth."""
+    from dvmcli.synth.dataset import SynthConfig, synthesise
+
+    cfg = SynthConfig(split=split, objects=objects, views=views, pairs_per_object=pairs_per_object,
+                      size=size, scenes=scenes, seed=seed, workers=workers)  # fmt: skip
+    with _progress() as progress:
+        task = progress.add_task(f"rendering {split}", total=None)
+
+        def tick(n: int, total: int) -> None:
+            progress.update(task, completed=n, total=total)
+
+        meta = synthesise(out_dir, cfg, tick)
+    _console().print(
+        f"{meta['views']} views of {len(meta['objects'])} objects, {meta['pairs']} pairs, "
+        f"{meta['scenes']} scenes in {meta['wall_s']:.1f} s ({meta['images_per_s']} images/s) -> {out_dir}"
+    )
+
+
+# ------------------------------------------------------------------- train
+@cli.command()
+@click.option("--config", "config_file", type=click.Path(path_type=Path, dir_okay=False, exists=True),
+              default=None, help="JSON file of TrainConfig fields (flags override it).")  # fmt: skip
+@click.option("--data", multiple=True, type=click.Path(path_type=Path, file_okay=False, exists=True),
+              help="Synth folder(s) of the train split.")  # fmt: skip
+@click.option("--val-data", multiple=True, type=click.Path(path_type=Path, file_okay=False, exists=True),
+              help="Synth folder(s) of the test split for held-out curves.")  # fmt: skip
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Run folder (resumes from its last.pt).")  # fmt: skip
+@click.option("--model", default=None, help="Model config name (lite, croco-b).")
+@click.option("--set", "overrides", multiple=True, help="Model config override, e.g. --set head=regression.")
+@click.option("--init", default=None, help="Weights to start from.")
+@click.option("--steps", type=click.IntRange(1), default=None)
+@click.option("--batch", type=click.IntRange(1), default=None)
+@click.option("--lr", type=float, default=None)
+@click.option("--seed", type=int, default=None)
+@click.option("--threads", type=click.IntRange(0), default=None)
+@click.option("--time-limit", "time_limit_s", type=float, default=None, help="Stop and save after seconds.")
+def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
+          time_limit_s) -> None:  # fmt: skip
+    """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
+    import dataclasses
+
+    from dvmcli.rotation.network import CONFIGS, DVMNetConfig
+    from dvmcli.train.loop import TrainConfig, train as run_train
+
+    fields = {}
+    if config_file is not None:
+        try:
+            fields = json.loads(config_file.read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{config_file}: not valid JSON: {exc}") from None
+        valid = {f.name for f in dataclasses.fields(TrainConfig)}
+        unknown = set(fields) - valid
+        if unknown:
+            raise InputError(f"{config_file}: unknown fields {sorted(unknown)}; valid: {sorted(valid)}")
+    flags = {"data": tuple(map(str, data)) or None, "val_data": tuple(map(str, val_data)) or None,
+             "out": str(out) if out else None, "model": model, "init": init, "steps": steps, "batch": batch,
+             "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s}  # fmt: skip
+    fields.update({k: v for k, v in flags.items() if v is not None})
+    for key in ("data", "val_data"):
+        if key in fields:
+            fields[key] = tuple(fields[key])
+    mo = dict(fields.get("model_overrides", {}))
+    types = {f.name: f.type for f in dataclasses.fields(DVMNetConfig)}
+    for item in overrides:
+        k, sep, v = item.partition("=")
+        if not sep or k not in types:
+            raise InputError(f"--set {item!r}: expected FIELD=VALUE with FIELD in {sorted(types)}")
+        base = getattr(CONFIGS["lite"], k)
+        mo[k] = type(base)(v) if not isinstance(base, bool) else v.lower() in ("1", "true", "yes")
+    fields["model_overrides"] = mo
+    cfg = TrainConfig(**fields)
+    if not cfg.data:
+        raise InputError("no training data: give --data DIR (made by `dvm synth --split train`)")
+    if cfg.model not in CONFIGS:
+        raise InputError(f"unknown model {cfg.model!r}; valid names: {', '.join(sorted(CONFIGS))}")
+    with _progress() as progress:
+        task = progress.add_task("training", total=cfg.steps)
+
+        def tick(step: int, total: int, rec: dict) -> None:
+            extra = f" val {rec['val']['mean_deg']:.1f} deg" if "val" in rec else ""
+            progress.update(task, completed=step,
+                            description=f"loss {rec['loss']:.3f} {rec['pairs_per_s']:.0f} pairs/s{extra}")  # fmt: skip
+
+        summary = run_train(cfg, tick)
+    _console().print(f"trained to step {summary['steps']}; weights in {summary['out']}/model.safetensors")
+
+
 # -------------------------------------------------------------------- info
 @cli.command()
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
@@ -277,9 +405,10 @@ def info(as_json: bool) -> None:
     import torch
 
     from dvmcli.detect import DETECTORS
-    from dvmcli.rotation import ROTATIONS, get_rotation_backend  # noqa: F401
-    from dvmcli.rotation import matching  # noqa: F401
+    from dvmcli.rotation import ROTATIONS, _register_builtin
     from dvmcli.rotation.weights import bundled_weights, sha256_file
+
+    _register_builtin()
 
     data = {
         "dvmcli": __version__,
@@ -324,28 +453,8 @@ def _one_line(exc: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: run the group, turning every expected failure into one line."""
-    args = sys.argv[1:] if argv is None else argv
-    debug = "--debug" in args
-    try:
-        rv = cli.main(args=args, prog_name="dvm", standalone_mode=False)
-    except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
-    except click.ClickException as exc:
-        click.echo(f"error: {_one_line(exc.format_message())}", err=True)
-        sys.exit(2 if exc.exit_code not in (0, 1) else exc.exit_code)
-    except click.exceptions.Abort:
-        click.echo("error: aborted", err=True)
-        sys.exit(130)
-    except (DvmError, ValueError, OSError) as exc:
-        if debug:
-            raise
-        click.echo(f"error: {_one_line(exc)}", err=True)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        click.echo("error: interrupted", err=True)
-        sys.exit(130)
-    sys.exit(rv if isinstance(rv, int) else 0)
+    """Entry point of the `dvm` script."""
+    cli.main(args=argv, prog_name="dvm")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -58,9 +58,9 @@ class CropParams:
 def square_box(xyxy, scale: float = DEFAULT_SCALE) -> tuple[float, float, float]:
     """The enlarged square around a box: ``(x0, y0, side)`` in image pixels."""
     x0, y0, x1, y1 = (float(v) for v in xyxy)
+    if not (x1 - x0 > 0 and y1 - y0 > 0):
+        raise ValueError(f"box {[x0, y0, x1, y1]} has no area")
     side = max(x1 - x0, y1 - y0) * scale
-    if not side > 0:
-        raise ValueError(f"box {list(xyxy)} has no area")
     cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
     return cx - 0.5 * side, cy - 0.5 * side, side
 

@@ -27,6 +27,7 @@ __all__ = [
     "average_rotations_chordal",
     "axis_angle_to_matrix",
     "backproject",
+    "crop_camera_rotation",
     "depth_from_box_ratio",
     "geodesic_angle",
     "geodesic_angle_deg",
@@ -308,3 +309,19 @@ def depth_from_box_ratio(
     dtype = next((v.dtype for v in values if isinstance(v, Tensor)), torch.float64)
     d_r, s_r, s_q, f_r, f_q = (torch.as_tensor(v, dtype=dtype) for v in values)
     return d_r * (f_q / f_r) * (s_r / s_q.clamp_min(1e-12))
+
+
+def crop_camera_rotation(K: Tensor, center_uv: Tensor) -> Tensor:
+    """Rotation ``(..., 3, 3)`` from a camera to the virtual camera that looks
+    through pixel ``center_uv`` ``(..., 2)`` (its z axis on that pixel's ray).
+
+    The minimal rotation taking the ray to +z: an object-centred crop is (nearly)
+    that virtual camera's image, so ``R_virtual = Rv @ R`` for an object pose ``R``.
+    """
+    ray = _normalize(backproject(center_uv, K))
+    z = torch.zeros_like(ray)
+    z[..., 2] = 1.0
+    axis = torch.linalg.cross(ray, z, dim=-1)  # |axis| = sin(angle)
+    cos = (ray * z).sum(-1, keepdim=True)
+    angle = torch.atan2(axis.norm(dim=-1, keepdim=True), cos)
+    return axis_angle_to_matrix(_normalize(axis) * angle)

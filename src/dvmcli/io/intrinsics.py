@@ -61,8 +61,8 @@ def _from_obj(obj: Any, what: str) -> np.ndarray:
                 return _from_obj(obj[key], what)
         raise InputError(f"{what}: JSON object needs fx, fy, cx, cy or a 'K' / 'cam_K' entry")
     if isinstance(obj, list):
-        if len(obj) == 3 and all(isinstance(r, list) for r in obj):
-            if any(len(r) != 3 for r in obj):
+        if obj and all(isinstance(r, list) for r in obj):
+            if len(obj) != 3 or any(len(r) != 3 for r in obj):
                 raise InputError(f"{what}: a 3x3 matrix needs three rows of three numbers")
             return _from_numbers(_numbers([v for r in obj for v in r], what), what)
         return _from_numbers(_numbers(obj, what), what)

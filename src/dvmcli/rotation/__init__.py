@@ -46,6 +46,9 @@ def get_rotation_backend(name: str, **kwargs) -> RotationBackend:
     """Instantiate the rotation backend ``name`` (ValueError lists the valid names)."""
     # Importing here registers the built-in backends without import-time cost
     # for users of the registry alone.
-    from dvmcli.rotation import matching  # noqa: F401
-
+    _register_builtin()
     return ROTATIONS.create(name, **kwargs)
+
+
+def _register_builtin() -> None:
+    from dvmcli.rotation import dvmnet, matching  # noqa: F401

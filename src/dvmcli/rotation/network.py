@@ -83,10 +83,11 @@ class DVMNetConfig:
 CONFIGS: dict[str, DVMNetConfig] = {
     # The released DVMNet (CroCo v2 ViT-B encoder, 224 px, 14^3 voxels of 64 channels).
     "croco-b": DVMNetConfig(),
-    # CPU model: 128 px, 8^3 voxels, a small encoder; trained here.
+    # CPU model: 128 px, 8^3 voxels of 32 channels, a 4-block 128-wide encoder; trained
+    # here. Sized by measurement (2-core CPU): ~24 ms per pair, ~36 training pairs/s.
     "lite": DVMNetConfig(
-        img_size=128, patch_size=16, enc_dim=192, enc_depth=6, enc_heads=3, cross_depth=2,
-        cross_heads=3, voxel_channels=32, dec_depth=2, dec_heads=4, mask_pool="patch",
+        img_size=128, patch_size=16, enc_dim=128, enc_depth=4, enc_heads=2, cross_depth=2,
+        cross_heads=2, voxel_channels=32, dec_depth=1, dec_heads=4, mask_pool="patch",
     ),  # fmt: skip
 }
 
@@ -419,7 +420,7 @@ def dvmnet_loss(
     """
     d = matrix_to_rotation_6d(out["rotation"], "columns") - matrix_to_rotation_6d(R_gt, "columns")
     l_rot = d.square().sum(-1).mean()
-    logs = {"rot": float(l_rot)}
+    logs = {"rot": float(l_rot.detach())}
     loss = l_rot
     if target_src is not None and ae_weight > 0:
         l_ae = 0.0
@@ -430,7 +431,7 @@ def dvmnet_loss(
             t = tgt.reshape(B, 4, n, patch, n, patch).permute(0, 2, 4, 3, 5, 1).reshape(B, n * n, patch, patch, 4)
             p = pred.reshape(B, n * n, patch, patch, 4)
             l_ae = l_ae + F.mse_loss(p[..., :3], t[..., :3]) + F.binary_cross_entropy_with_logits(p[..., 3], t[..., 3])
-        logs["ae"] = float(l_ae)
+        logs["ae"] = float(l_ae.detach())
         loss = loss + ae_weight * l_ae
     return loss, logs
 

@@ -1,0 +1,1 @@
+"""Training the rotation network on `dvm synth` data (`dvm train`)."""

@@ -1,0 +1,121 @@
+"""Pairs of object-centred crops from `dvm synth` views, with targets in crop frames.
+
+Each view is cropped around its (jittered) ground-truth box exactly as the
+pipeline crops detections (:func:`dvmcli.crop.crop_square`). The network sees
+crops, so its target is the relative rotation between the two crops' virtual
+cameras: ``dR_crop = Rv_q (R_q R_r^T) Rv_r^T`` (:func:`crop_camera_rotation`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from dvmcli.crop import crop_square
+from dvmcli.geometry import crop_camera_rotation
+
+__all__ = ["PairSampler", "ViewSet", "crop_frame_rotation"]
+
+
+def crop_frame_rotation(K_crop: np.ndarray, size: int) -> np.ndarray:
+    """``Rv`` ``(3,3)``: camera frame -> virtual frame of a ``size`` crop with intrinsics ``K_crop``."""
+    c = torch.tensor([size / 2, size / 2], dtype=torch.float64)
+    return crop_camera_rotation(torch.as_tensor(K_crop, dtype=torch.float64), c).numpy()
+
+
+@dataclass
+class ViewSet:
+    """All views of one or more synth folders, decoded into memory."""
+
+    images: np.ndarray  # (V, S, S, 3) uint8 full renders
+    masks: np.ndarray  # (V, S, S) uint8 {0, 255}
+    R: np.ndarray  # (V, 3, 3) object -> camera
+    K: np.ndarray  # (V, 3, 3)
+    boxes: np.ndarray  # (V, 4) xyxy, pixels
+    groups: list[np.ndarray]  # view indices per object
+
+    @classmethod
+    def load(cls, folders: list[Path], limit_objects: int | None = None) -> ViewSet:
+        rows = []
+        for folder in folders:
+            folder = Path(folder)
+            for line in (folder / "views.jsonl").read_text().splitlines():
+                r = json.loads(line)
+                r["_dir"] = folder
+                rows.append(r)
+        objs = sorted({(str(r["_dir"]), r["object"]) for r in rows})
+        if limit_objects is not None:
+            objs = objs[:limit_objects]
+        keep = set(objs)
+        rows = [r for r in rows if (str(r["_dir"]), r["object"]) in keep]
+        images = np.stack([np.asarray(Image.open(r["_dir"] / r["image"]).convert("RGB")) for r in rows])
+        masks = np.stack([np.asarray(Image.open(r["_dir"] / r["mask"]).convert("L")) for r in rows])
+        index: dict[tuple[str, str], list[int]] = {}
+        for i, r in enumerate(rows):
+            index.setdefault((str(r["_dir"]), r["object"]), []).append(i)
+        groups = [np.asarray(v) for v in index.values() if len(v) >= 2]
+        return cls(
+            images=images, masks=masks,
+            R=np.asarray([r["R"] for r in rows], dtype=np.float64),
+            K=np.asarray([r["K"] for r in rows], dtype=np.float64),
+            boxes=np.asarray([r["bbox"] for r in rows], dtype=np.float64), groups=groups,
+        )  # fmt: skip
+
+
+class PairSampler:
+    """Random same-object pairs as training batches (seeded, reproducible)."""
+
+    def __init__(self, views: ViewSet, size: int, seed: int = 0, jitter: float = 0.08,
+                 colour: float = 0.15) -> None:  # fmt: skip
+        self.v, self.size = views, size
+        self.rng = np.random.default_rng(seed)
+        self.jitter = jitter  # box centre/size jitter, fraction of the box side
+        self.colour = colour  # brightness/contrast jitter amplitude
+
+    def _crop(self, i: int, jitter: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x0, y0, x1, y1 = self.v.boxes[i]
+        if jitter and self.jitter > 0:
+            s = max(x1 - x0, y1 - y0)
+            dx, dy = self.rng.uniform(-self.jitter, self.jitter, 2) * s
+            k = 1 + self.rng.uniform(-self.jitter, self.jitter)
+            cx, cy = 0.5 * (x0 + x1) + dx, 0.5 * (y0 + y1) + dy
+            hw, hh = 0.5 * (x1 - x0) * k, 0.5 * (y1 - y0) * k
+            x0, y0, x1, y1 = cx - hw, cy - hh, cx + hw, cy + hh
+        img, cp = crop_square(self.v.images[i], (x0, y0, x1, y1), self.size)
+        mask, _ = crop_square(self.v.masks[i], (x0, y0, x1, y1), self.size)
+        Rv = crop_frame_rotation(cp.crop_K(self.v.K[i]), self.size)
+        return img, mask, Rv
+
+    def batch(self, n: int, jitter: bool = True) -> dict[str, torch.Tensor]:
+        """``ref``/``query`` uint8 ``(n, S, S, 3)``, masks ``(n, S, S)`` float, ``R`` ``(n, 3, 3)``
+        crop-frame relative rotations, ``R_cam`` camera-frame ones."""
+        refs, qs, mr, mq, Rs, Rc = [], [], [], [], [], []
+        for _ in range(n):
+            g = self.v.groups[self.rng.integers(len(self.v.groups))]
+            a, b = self.rng.choice(g, 2, replace=False)
+            ia, ma, Ra = self._crop(int(a), jitter)
+            ib, mb, Rb = self._crop(int(b), jitter)
+            dR = self.v.R[b] @ self.v.R[a].T
+            refs.append(ia)
+            qs.append(ib)
+            mr.append(ma)
+            mq.append(mb)
+            Rs.append(Rb @ dR @ Ra.T)
+            Rc.append(dR)
+        out = {
+            "ref": torch.from_numpy(np.stack(refs)), "query": torch.from_numpy(np.stack(qs)),
+            "ref_mask": torch.from_numpy(np.stack(mr)).float() / 255, "query_mask": torch.from_numpy(np.stack(mq)).float() / 255,
+            "R": torch.from_numpy(np.stack(Rs)).float(), "R_cam": torch.from_numpy(np.stack(Rc)).float(),
+        }  # fmt: skip
+        if jitter and self.colour > 0:
+            for key in ("ref", "query"):
+                x = out[key].float()
+                gain = 1 + torch.empty(n, 1, 1, 1).uniform_(-self.colour, self.colour)
+                bias = torch.empty(n, 1, 1, 1).uniform_(-self.colour, self.colour) * 255 * 0.5
+                out[key] = (x * gain + bias).clamp(0, 255).to(torch.uint8)
+        return out

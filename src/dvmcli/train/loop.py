@@ -1,0 +1,225 @@
+"""The training loop: seeded, resumable, data-parallel under torchrun (gloo or NCCL)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dvmcli.geometry import geodesic_angle_deg
+from dvmcli.rotation.checkpoint import load_official_state_dict, save_model
+from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, dvmnet_loss, normalise_images
+from dvmcli.rotation.weights import load_state_dict
+from dvmcli.train.data import PairSampler, ViewSet
+
+__all__ = ["TrainConfig", "evaluate_sampler", "train"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run (`dvm train` flags or a JSON config file)."""
+
+    data: tuple[str, ...] = ()  # synth folders with views.jsonl (training split)
+    val_data: tuple[str, ...] = ()  # synth folders for held-out validation (test split)
+    out: str = "runs/lite"  # run folder: checkpoints, log, curves, final weights
+    model: str = "lite"  # name in dvmcli.rotation.network.CONFIGS
+    model_overrides: dict = field(default_factory=dict)  # DVMNetConfig fields to change (ablations)
+    init: str | None = None  # weights to start from (path or bundled name)
+    steps: int = 2000  # optimiser steps (in total, counting resumed ones)
+    batch: int = 32  # pairs per step per process
+    lr: float = 3e-4  # peak learning rate (AdamW)
+    weight_decay: float = 0.05
+    warmup: int = 200  # linear warm-up steps, then cosine decay to 5% of lr
+    ae_weight: float = 1.0  # weight of the image + mask reconstruction loss L_ae
+    grad_clip: float = 1.0
+    seed: int = 0
+    threads: int = 0  # torch threads per process; 0: leave torch's default
+    log_every: int = 20
+    val_every: int = 250
+    val_pairs: int = 256
+    ckpt_every: int = 250
+    time_limit_s: float = 0.0  # stop (and save) after this wall time; 0: no limit
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    p = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def _targets(batch: dict, key: str, mask_key: str) -> torch.Tensor:
+    """(B, 4, S, S): the masked object image in [0, 1], then its mask."""
+    img = batch[key].permute(0, 3, 1, 2).float() / 255
+    m = batch[mask_key][:, None]
+    return torch.cat((img * m, m), dim=1)
+
+
+@torch.no_grad()
+def evaluate_sampler(model: DVMNet, sampler: PairSampler, n: int, batch: int = 64) -> dict[str, float]:
+    """Geodesic error (degrees, crop frames) on ``n`` fixed pairs of ``sampler``."""
+    was = model.training
+    model.eval()
+    errs = []
+    state = sampler.rng.bit_generator.state
+    sampler.rng = np.random.default_rng(12345)  # the same pairs at every evaluation
+    done = 0
+    while done < n:
+        b = sampler.batch(min(batch, n - done), jitter=False)
+        out = model(normalise_images(b["ref"]), normalise_images(b["query"]))
+        errs.append(geodesic_angle_deg(out["rotation"].double(), b["R"].double()))
+        done += b["R"].shape[0]
+    sampler.rng.bit_generator.state = state
+    model.train(was)
+    e = torch.cat(errs).numpy()
+    return {"mean_deg": float(e.mean()), "median_deg": float(np.median(e)),
+            "acc15": float((e < 15).mean()), "acc30": float((e < 30).mean())}  # fmt: skip
+
+
+def _plot(log: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    st = [r["step"] for r in log if "loss" in r]
+    for key in ("loss", "rot", "ae"):
+        ys = [r[key] for r in log if key in r]
+        if ys:
+            ax[0].plot(st[: len(ys)], ys, label=key)
+    ax[0].set_yscale("log")
+    ax[0].set_xlabel("step")
+    ax[0].legend()
+    ax[0].set_title("training loss")
+    vs = [(r["step"], r["val"]["mean_deg"], r["val"]["median_deg"]) for r in log if "val" in r]
+    if vs:
+        s, m, md = zip(*vs, strict=True)
+        ax[1].plot(s, m, "o-", label="mean")
+        ax[1].plot(s, md, "s-", label="median")
+        ax[1].legend()
+    ax[1].set_xlabel("step")
+    ax[1].set_ylabel("rotation error (deg)")
+    ax[1].set_title("held-out pairs")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _save_ckpt(path: Path, model, opt, step: int, sampler: PairSampler, log: list[dict]) -> None:
+    state = {
+        "model": model.state_dict(), "optim": opt.state_dict(), "step": torch.tensor(step),
+        "torch_rng": torch.get_rng_state(),
+        "np_rng": json.dumps(sampler.rng.bit_generator.state),
+    }  # fmt: skip
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    (path.parent / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+
+
+def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = None) -> dict:
+    """Run (or resume) ``cfg``; returns a summary. Under torchrun each process
+    trains on its own pair stream (seed + rank) and gradients are averaged."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    ddp = world > 1
+    if ddp:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(cfg.seed + rank)
+    mcfg: DVMNetConfig = replace(CONFIGS[cfg.model], **cfg.model_overrides)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = DVMNet(mcfg)
+    if cfg.init:
+        from dvmcli.rotation.weights import resolve_weights
+
+        load_official_state_dict(model, load_state_dict(resolve_weights(cfg.init).path))
+    model.to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    views = ViewSet.load([Path(d) for d in cfg.data])
+    sampler = PairSampler(views, mcfg.img_size, seed=cfg.seed + 1000 * rank)
+    val = None
+    if cfg.val_data and rank == 0:
+        val = PairSampler(ViewSet.load([Path(d) for d in cfg.val_data]), mcfg.img_size, seed=7)
+    step, log = 0, []
+    ckpt = out / "last.pt"
+    if ckpt.exists():
+        st = torch.load(ckpt, map_location="cpu", weights_only=True)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optim"])
+        step = int(st["step"])
+        torch.set_rng_state(st["torch_rng"])
+        sampler.rng.bit_generator.state = json.loads(st["np_rng"])
+        if (out / "log.jsonl").exists():
+            log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines() if x.strip()]
+    net = model
+    if ddp:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model)
+    (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": asdict(mcfg)}, indent=2))
+    model.train()
+    t_start = time.perf_counter()
+    t_log, n_pairs = time.perf_counter(), 0
+    acc: dict[str, list[float]] = {}
+    while step < cfg.steps:
+        for g in opt.param_groups:
+            g["lr"] = _lr(cfg, step)
+        b = sampler.batch(cfg.batch)
+        ref, query = normalise_images(b["ref"]).to(device), normalise_images(b["query"]).to(device)
+        o = net(ref, query)
+        loss, logs = dvmnet_loss(
+            o, b["R"].to(device), _targets(b, "ref", "ref_mask").to(device),
+            _targets(b, "query", "query_mask").to(device), cfg.ae_weight, mcfg.patch_size,
+        )  # fmt: skip
+        opt.zero_grad(set_to_none=True)
+        if torch.isfinite(loss):
+            loss.backward()
+            gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            if torch.isfinite(gn):
+                opt.step()
+        step += 1
+        n_pairs += cfg.batch * world
+        for k, v in {"loss": float(loss.detach()), **logs}.items():
+            acc.setdefault(k, []).append(v)
+        if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps):
+            dt = time.perf_counter() - t_log
+            rec = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
+                   "lr": _lr(cfg, step - 1), "pairs_per_s": n_pairs / max(dt, 1e-9),
+                   "wall_s": time.perf_counter() - t_start}  # fmt: skip
+            acc, t_log, n_pairs = {}, time.perf_counter(), 0
+            if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                rec["val"] = evaluate_sampler(model, val, cfg.val_pairs)
+            log.append(rec)
+            if progress:
+                progress(step, cfg.steps, rec)
+        over_time = cfg.time_limit_s and time.perf_counter() - t_start > cfg.time_limit_s
+        if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps or over_time):
+            _save_ckpt(ckpt, model, opt, step, sampler, log)
+            _plot(log, out / "loss.png")
+            save_model(model.cpu() if device.type != "cpu" else model, out / "model.safetensors",
+                       {"steps": str(step)})  # fmt: skip
+            model.to(device)
+        if over_time:
+            break
+    if ddp:
+        import torch.distributed as dist
+
+        dist.barrier()
+        dist.destroy_process_group()
+    return {"steps": step, "out": str(out), "last": log[-1] if log else None}
