@@ -19,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 from dvmcli.synth.assets import named_meshes
-from dvmcli.synth.dataset import _composite, _box, _rx, _ry, make_backgrounds, random_rotation
+from dvmcli.synth.dataset import _box, _composite, _rx, _ry, make_backgrounds, random_rotation
 from dvmcli.synth.render import Light, Renderer
 
 HERE = Path(__file__).resolve().parent
@@ -52,11 +52,14 @@ def main() -> None:
         (R_r, ref, ref_box), (R_q, query, q_box) = views
         Image.fromarray(ref).save(d / "ref.png")
         Image.fromarray(query).save(d / "query.png")
-        (d / "K.json").write_text(json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}) + "\n")
+        (d / "K.json").write_text(
+            json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}) + "\n"
+        )
         gt = {"id": name, "R_delta": (R_q @ R_r.T).tolist(), "t_query": t.tolist(), "bbox": q_box,
               "ref_bbox": ref_box, "ref_rotation": R_r.tolist()}  # fmt: skip
         (d / "gt.json").write_text(json.dumps(gt, indent=2) + "\n")
-        pairs.append({"id": name, "ref": f"{name}/ref.png", "query": f"{name}/query.png", "K": f"{name}/K.json",
+        pairs.append({"id": name, "ref": f"{name}/ref.png", "query": f"{name}/query.png",
+                      "K": f"{name}/K.json",
                       "prompt": name, "bbox": q_box, "ref_bbox": ref_box, "ref_depth": 4.0})  # fmt: skip
         gts.append({k: gt[k] for k in ("id", "R_delta", "t_query", "bbox")})
     (HERE / "pairs.jsonl").write_text("".join(json.dumps(p) + "\n" for p in pairs))

@@ -91,7 +91,9 @@ def _pairs(tmp_path, extra_lines=()):
 
 
 def test_batch_with_a_broken_line_keeps_the_others(tmp_path):
-    p = _pairs(tmp_path, ["{not json", json.dumps({"id": "missing", "ref": "nope.png", "query": "duck/query.png"})])
+    p = _pairs(
+        tmp_path, ["{not json", json.dumps({"id": "missing", "ref": "nope.png", "query": "duck/query.png"})]
+    )
     out = tmp_path / "out.jsonl"
     r = run("batch", "--pairs", p, "-o", out, "--overlays", tmp_path / "ov")
     assert r.exit_code == 1, r.stderr
@@ -176,6 +178,8 @@ def test_bad_files(tmp_path):
     (tmp_path / "bad.safetensors").write_bytes(b"\x00" * 64)
     one_line_error(run("estimate", DUCK / "ref.png", DUCK / "query.png", "--rotation", "dvmnet",
                        "--weights", tmp_path / "bad.safetensors"), contains="corrupt")  # fmt: skip
-    one_line_error(run("batch", "--pairs", tmp_path / "none.jsonl", "-o", tmp_path / "o.jsonl"), contains="not found")
+    one_line_error(
+        run("batch", "--pairs", tmp_path / "none.jsonl", "-o", tmp_path / "o.jsonl"), contains="not found"
+    )
     one_line_error(run("batch", "-o", tmp_path / "o.jsonl"), contains="either --pairs")
     one_line_error(run("estimate"), contains="Missing argument")

@@ -24,10 +24,14 @@ def test_maps_are_inverse_and_K_is_consistent():
     full = K @ X
     crop = p.crop_K(K) @ X
     np.testing.assert_allclose(p.to_crop(full[:2] / full[2]), crop[:2] / crop[2])
-    np.testing.assert_allclose(p.box_to_image(p.to_crop(np.array([[1.0, 2.0], [3.0, 4.0]])).reshape(4)), [1, 2, 3, 4])
+    np.testing.assert_allclose(
+        p.box_to_image(p.to_crop(np.array([[1.0, 2.0], [3.0, 4.0]])).reshape(4)), [1, 2, 3, 4]
+    )
 
 
-@pytest.mark.parametrize("box,size", [((40, 30, 80, 90), 128), ((40, 30, 80, 90), 32), ((0, 10, 200, 190), 64)])
+@pytest.mark.parametrize(
+    "box,size", [((40, 30, 80, 90), 128), ((40, 30, 80, 90), 32), ((0, 10, 200, 190), 64)]
+)
 def test_crop_content_lands_where_the_map_says(box, size):
     img = np.zeros((240, 320, 3), np.uint8)
     cv2.circle(img, (60, 55), 4, (255, 255, 255), -1)  # centre at pixel centre (60.5, 55.5)
@@ -37,7 +41,9 @@ def test_crop_content_lands_where_the_map_says(box, size):
     assert g.sum() > 0
     ys, xs = np.mgrid[0:size, 0:size]
     centroid = np.array([(xs * g).sum() / g.sum() + 0.5, (ys * g).sum() / g.sum() + 0.5])
-    np.testing.assert_allclose(centroid, p.to_crop(np.array([60.5, 55.5])), atol=0.35 * max(1, 1 / p.scale) + 0.3)
+    np.testing.assert_allclose(
+        centroid, p.to_crop(np.array([60.5, 55.5])), atol=0.35 * max(1, 1 / p.scale) + 0.3
+    )
 
 
 def test_crop_pads_outside_the_image():

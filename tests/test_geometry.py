@@ -42,7 +42,9 @@ def test_6d_rows_is_transpose_of_columns(dtype):
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_6d_round_trip(conv, dtype):
     R = random_R(30, dtype)
-    torch.testing.assert_close(G.rotation_6d_to_matrix(G.matrix_to_rotation_6d(R, conv), conv), R, **tol(dtype))
+    torch.testing.assert_close(
+        G.rotation_6d_to_matrix(G.matrix_to_rotation_6d(R, conv), conv), R, **tol(dtype)
+    )
 
 
 def test_6d_bad_convention_and_shape():
@@ -63,7 +65,8 @@ def test_quaternion_against_scipy(dtype):
     ours = G.matrix_to_quaternion(R)
     ref = torch.where(q[:, 3:] < 0, -q, q)
     torch.testing.assert_close(ours, ref, **tol(dtype))
-    torch.testing.assert_close(ours, roma.rotmat_to_unitquat(R) * torch.sign(roma.rotmat_to_unitquat(R)[:, 3:]),
+    q_roma = roma.rotmat_to_unitquat(R)
+    torch.testing.assert_close(ours, q_roma * torch.sign(q_roma[:, 3:]),
                                **tol(dtype))  # fmt: skip
 
 
@@ -78,8 +81,12 @@ def test_quaternion_near_180_degrees():
 def test_axis_angle_against_scipy(dtype):
     rot = Rotation.random(100, random_state=4)
     v = torch.from_numpy(rot.as_rotvec()).to(dtype)
-    torch.testing.assert_close(G.axis_angle_to_matrix(v), torch.from_numpy(rot.as_matrix()).to(dtype), **tol(dtype))
-    torch.testing.assert_close(G.matrix_to_axis_angle(torch.from_numpy(rot.as_matrix()).to(dtype)), v, **tol(dtype))
+    torch.testing.assert_close(
+        G.axis_angle_to_matrix(v), torch.from_numpy(rot.as_matrix()).to(dtype), **tol(dtype)
+    )
+    torch.testing.assert_close(
+        G.matrix_to_axis_angle(torch.from_numpy(rot.as_matrix()).to(dtype)), v, **tol(dtype)
+    )
 
 
 def test_axis_angle_zero_is_finite_with_gradient():
@@ -93,8 +100,15 @@ def test_axis_angle_zero_is_finite_with_gradient():
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_geodesic_against_roma(dtype):
     A, B = random_R(64, dtype, 5), random_R(64, dtype, 6)
-    torch.testing.assert_close(G.geodesic_angle(A, B), roma.rotmat_geodesic_distance(A, B), atol=2e-4 if dtype == torch.float32 else 1e-9, rtol=0)  # noqa: E501
-    assert torch.allclose(G.geodesic_angle(A, A), torch.zeros(64, dtype=dtype), atol=1e-3 if dtype == torch.float32 else 1e-7)
+    torch.testing.assert_close(
+        G.geodesic_angle(A, B),
+        roma.rotmat_geodesic_distance(A, B),
+        atol=2e-4 if dtype == torch.float32 else 1e-9,
+        rtol=0,
+    )  # noqa: E501
+    assert torch.allclose(
+        G.geodesic_angle(A, A), torch.zeros(64, dtype=dtype), atol=1e-3 if dtype == torch.float32 else 1e-7
+    )
     assert torch.allclose(G.geodesic_angle_deg(A, B), G.geodesic_angle(A, B).rad2deg())
 
 
@@ -114,7 +128,9 @@ def test_procrustes_against_scipy_align_vectors(dtype):
     ref, _ = Rotation.align_vectors(b, a, weights=w)  # rotation mapping a onto b, no centring
     R, t = G.weighted_procrustes(torch.from_numpy(a).to(dtype), torch.from_numpy(b).to(dtype),
                                  torch.from_numpy(w).to(dtype), center="none")  # fmt: skip
-    torch.testing.assert_close(R, torch.from_numpy(ref.as_matrix()).to(dtype), atol=1e-5 if dtype == torch.float32 else 1e-9, rtol=0)  # noqa: E501
+    torch.testing.assert_close(
+        R, torch.from_numpy(ref.as_matrix()).to(dtype), atol=1e-5 if dtype == torch.float32 else 1e-9, rtol=0
+    )  # noqa: E501
     assert torch.all(t == 0)
 
 
@@ -179,7 +195,7 @@ def test_procrustes_bad_center():
 def test_gradcheck_procrustes_and_conversions():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(12, 3, dtype=torch.float64, generator=g)
-    y = (x @ random_R(1, torch.float64, 3)[0].T + 0.1 * torch.randn(12, 3, dtype=torch.float64, generator=g))
+    y = x @ random_R(1, torch.float64, 3)[0].T + 0.1 * torch.randn(12, 3, dtype=torch.float64, generator=g)
     w = torch.rand(12, dtype=torch.float64, generator=g).requires_grad_()
     y.requires_grad_()
     assert torch.autograd.gradcheck(lambda y, w: G.weighted_procrustes(x, y, w)[0], (y, w))
@@ -197,7 +213,9 @@ def test_gradcheck_procrustes_and_conversions():
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_rotation_averaging(dtype):
     base = random_R(1, dtype, 12)[0]
-    noise = torch.from_numpy(Rotation.from_rotvec(np.random.default_rng(1).normal(scale=0.05, size=(7, 3))).as_matrix()).to(dtype)  # noqa: E501
+    noise = torch.from_numpy(
+        Rotation.from_rotvec(np.random.default_rng(1).normal(scale=0.05, size=(7, 3))).as_matrix()
+    ).to(dtype)  # noqa: E501
     Rs = noise @ base
     for f in (G.average_rotations_6d, G.average_rotations_chordal):
         m = f(Rs)
@@ -209,7 +227,9 @@ def test_rotation_averaging(dtype):
     torch.testing.assert_close(G.average_rotations_6d(Rs, w), Rs[1], **tol(dtype))
     torch.testing.assert_close(G.average_rotations_chordal(Rs, w), Rs[1], **tol(dtype))
     # Chordal mean equals roma's special procrustes of the mean matrix.
-    torch.testing.assert_close(G.average_rotations_chordal(Rs), roma.special_procrustes(Rs.mean(0)), **tol(dtype))
+    torch.testing.assert_close(
+        G.average_rotations_chordal(Rs), roma.special_procrustes(Rs.mean(0)), **tol(dtype)
+    )
 
 
 def test_backproject_project_round_trip():

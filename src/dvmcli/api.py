@@ -225,7 +225,9 @@ class Estimator:
             "rotation": self.rotation.name,
             "weights": self.rotation.weights_name,
             "sha256": self.rotation.sha256,
-            "detector": box.source if box.source != "detector" else (self.config.detector or self.config.default_detector),
+            "detector": box.source
+            if box.source != "detector"
+            else (self.config.detector or self.config.default_detector),
         }
         return PoseResult(
             id=str(id), ref=ref_name, query=q_name, delta_R=dR,

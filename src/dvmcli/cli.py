@@ -38,9 +38,17 @@ def _progress():
 def estimation_options(f):
     """Options shared by `estimate` and `batch`."""
     opts = [
-        click.option("--weights", default=None, help="Weights of a learned rotation backend: path or bundled name."),
-        click.option("--detector", default=None, help="Detector backend (default: 'given' with --bbox, else full-image)."),
-        click.option("--rotation", "rotation", default="matching", show_default=True, help="Rotation backend."),
+        click.option(
+            "--weights", default=None, help="Weights of a learned rotation backend: path or bundled name."
+        ),
+        click.option(
+            "--detector",
+            default=None,
+            help="Detector backend (default: 'given' with --bbox, else full-image).",
+        ),
+        click.option(
+            "--rotation", "rotation", default="matching", show_default=True, help="Rotation backend."
+        ),
         click.option("--device", default="cpu", show_default=True, type=click.Choice(["cpu", "cuda"])),
     ]
     for o in reversed(opts):
@@ -301,7 +309,9 @@ def viz(result: Path, output: Path | None) -> None:
 @click.option("--views", type=click.IntRange(2), default=8, show_default=True, help="Orbit views per object.")
 @click.option("--pairs-per-object", type=click.IntRange(1), default=8, show_default=True)
 @click.option("--size", type=click.IntRange(32, 1024), default=128, show_default=True, help="Image side, px.")
-@click.option("--scenes", type=click.IntRange(0), default=0, show_default=True, help="Cluttered detector scenes.")
+@click.option(
+    "--scenes", type=click.IntRange(0), default=0, show_default=True, help="Cluttered detector scenes."
+)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes.")
 def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, workers) -> None:
@@ -348,7 +358,8 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
     import dataclasses
 
     from dvmcli.rotation.network import CONFIGS, DVMNetConfig
-    from dvmcli.train.loop import TrainConfig, train as run_train
+    from dvmcli.train.loop import TrainConfig
+    from dvmcli.train.loop import train as run_train
 
     fields = {}
     if config_file is not None:
@@ -386,8 +397,8 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
 
         def tick(step: int, total: int, rec: dict) -> None:
             extra = f" val {rec['val']['mean_deg']:.1f} deg" if "val" in rec else ""
-            progress.update(task, completed=step,
-                            description=f"loss {rec['loss']:.3f} {rec['pairs_per_s']:.0f} pairs/s{extra}")  # fmt: skip
+            desc = f"loss {rec['loss']:.3f} {rec['pairs_per_s']:.0f} pairs/s{extra}"
+            progress.update(task, completed=step, description=desc)
 
         summary = run_train(cfg, tick)
     _console().print(f"trained to step {summary['steps']}; weights in {summary['out']}/model.safetensors")

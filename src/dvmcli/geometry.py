@@ -111,18 +111,19 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
         dim=-1,
     )
     r = torch.sqrt(sq.clamp_min(1e-20))
-    d21, d12 = m[..., 2, 1], m[..., 1, 2]
-    d02, d20 = m[..., 0, 2], m[..., 2, 0]
-    d10, d01 = m[..., 1, 0], m[..., 0, 1]
-    cand = torch.stack(
+    a, b, c = m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]
+    xy, xz, yz = m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2]
+    # Row i of this symmetric matrix is 4 q_i q; dividing by 2 |q_i| gives q.
+    N = torch.stack(
         (
-            torch.stack((r[..., 0], (d10 + d01) / r[..., 0], (d02 + d20) / r[..., 0], (d21 - d12) / r[..., 0]), -1),
-            torch.stack(((d10 + d01) / r[..., 1], r[..., 1], (d21 + d12) / r[..., 1], (d02 - d20) / r[..., 1]), -1),
-            torch.stack(((d02 + d20) / r[..., 2], (d21 + d12) / r[..., 2], r[..., 2], (d10 - d01) / r[..., 2]), -1),
-            torch.stack(((d21 - d12) / r[..., 3], (d02 - d20) / r[..., 3], (d10 - d01) / r[..., 3], r[..., 3]), -1),
+            torch.stack((sq[..., 0], xy, xz, a), -1),
+            torch.stack((xy, sq[..., 1], yz, b), -1),
+            torch.stack((xz, yz, sq[..., 2], c), -1),
+            torch.stack((a, b, c, sq[..., 3]), -1),
         ),
         dim=-2,
-    ) * 0.5  # fmt: skip
+    )
+    cand = N / (2 * r[..., :, None])
     best = sq.argmax(dim=-1)
     q = torch.gather(cand, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
     q = _normalize(q)

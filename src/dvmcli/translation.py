@@ -51,6 +51,8 @@ def estimate_translation(
     direction = ray / np.linalg.norm(ray)
     vector = depth = None
     if ref_depth is not None and ref_bbox is not None and K_ref is not None:
-        depth = float(depth_from_box_ratio(ref_depth, _side(ref_bbox), _side(bbox), _focal(K_ref), _focal(K_query)))
+        depth = float(
+            depth_from_box_ratio(ref_depth, _side(ref_bbox), _side(bbox), _focal(K_ref), _focal(K_query))
+        )
         vector = ray * depth
     return TranslationEstimate(direction, vector, depth, (float(uv[0]), float(uv[1])))

@@ -63,7 +63,12 @@ def _text(img, text, org, scale, colour=(255, 255, 255)) -> None:
     """Text on a darkened band, legible on any background."""
     (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
     x, y = org
-    x0, y0, x1, y1 = max(x - 3, 0), max(y - h - 4, 0), min(x + w + 3, img.shape[1]), min(y + base + 2, img.shape[0])
+    x0, y0, x1, y1 = (
+        max(x - 3, 0),
+        max(y - h - 4, 0),
+        min(x + w + 3, img.shape[1]),
+        min(y + base + 2, img.shape[0]),
+    )
     img[y0:y1, x0:x1] = (img[y0:y1, x0:x1] * 0.35).astype(np.uint8)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
@@ -102,8 +107,10 @@ def draw_overlay(
     _text(canvas, "query", (10, 24), fs)
     _text(canvas, "reference", (qp.shape[1] + 18, 24), fs)
     rot = result["rotation"]
-    lines = [f"dR {rot['angle_deg']:.1f} deg  conf {result.get('confidence', 0):.2f}",
-             f"box: {result['bbox']['source']}  rot: {result.get('model', {}).get('rotation', '?')}"]  # fmt: skip
+    lines = [
+        f"dR {rot['angle_deg']:.1f} deg  conf {result.get('confidence', 0):.2f}",
+        f"box: {result['bbox']['source']}  rot: {result.get('model', {}).get('rotation', '?')}",
+    ]
     y = PANEL_HEIGHT - 16 - 24 * (len(lines) - 1)
     for line in lines:
         _text(canvas, line, (10, y), fs)

@@ -57,9 +57,7 @@ def check_box_in_image(box, width: int, height: int, what: str = "bbox") -> tupl
     x0, y0, x1, y1 = (float(v) for v in box)
     cx0, cy0, cx1, cy1 = max(x0, 0.0), max(y0, 0.0), min(x1, float(width)), min(y1, float(height))
     if cx1 - cx0 < 1 or cy1 - cy0 < 1:
-        raise InputError(
-            f"{what} {[x0, y0, x1, y1]} lies outside the {width}x{height} image"
-        )
+        raise InputError(f"{what} {[x0, y0, x1, y1]} lies outside the {width}x{height} image")
     return cx0, cy0, cx1, cy1
 
 

@@ -16,6 +16,7 @@ from dvmcli.io.intrinsics import parse_K
 
 __all__ = ["PairSpec", "parse_box", "parse_rotation", "read_pairs"]
 
+
 @dataclass(frozen=True)
 class PairSpec:
     """One pair to estimate, with paths already resolved."""

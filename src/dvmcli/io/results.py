@@ -74,7 +74,9 @@ def pretty(obj: Any) -> str:
     """Indented JSON with every list of numbers kept on one line (readable matrices)."""
     text = json.dumps(obj, indent=2, allow_nan=False)
     # Collapse innermost arrays (no nested brackets or objects inside).
-    return re.sub(r"\[\s*([^\[\]{}]*?)\s*\]", lambda m: "[" + re.sub(r"\s*\n\s*", " ", m.group(1)) + "]", text)
+    return re.sub(
+        r"\[\s*([^\[\]{}]*?)\s*\]", lambda m: "[" + re.sub(r"\s*\n\s*", " ", m.group(1)) + "]", text
+    )
 
 
 def append_jsonl(fh: IO[str], obj: dict) -> None:

@@ -26,7 +26,7 @@ META_KEY = "dvmnet_config"  # safetensors metadata entry holding the config as J
 
 def _strip(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     if any(k.startswith("model.") for k in sd):
-        sd = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
+        sd = {k[len("model.") :]: v for k, v in sd.items() if k.startswith("model.")}
     return {k: v for k, v in sd.items() if not _UNUSED.match(k)}
 
 

@@ -68,10 +68,13 @@ class DVMNetConfig:
     def __post_init__(self) -> None:
         if self.img_size % self.patch_size:
             raise ValueError(f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
-        for name, dim, heads in (("enc", self.enc_dim, self.enc_heads), ("cross", self.enc_dim, self.cross_heads),
+        for name, dim, heads in (("enc", self.enc_dim, self.enc_heads),
+                                 ("cross", self.enc_dim, self.cross_heads),
                                  ("dec", self.voxel_channels * self.grid, self.dec_heads)):  # fmt: skip
             if dim % heads or (dim // heads) % 4:
-                raise ValueError(f"{name} width {dim} must split into heads of a multiple of 4 ({heads} heads)")
+                raise ValueError(
+                    f"{name} width {dim} must split into heads of a multiple of 4 ({heads} heads)"
+                )
         if self.mask_pool not in ("last-column", "patch"):
             raise ValueError(f"unknown mask_pool {self.mask_pool!r}; valid: last-column, patch")
         if self.weighting not in ("both", "objectness", "mask", "none"):
@@ -86,8 +89,17 @@ CONFIGS: dict[str, DVMNetConfig] = {
     # CPU model: 128 px, 8^3 voxels of 32 channels, a 4-block 128-wide encoder; trained
     # here. Sized by measurement (2-core CPU): ~24 ms per pair, ~36 training pairs/s.
     "lite": DVMNetConfig(
-        img_size=128, patch_size=16, enc_dim=128, enc_depth=4, enc_heads=2, cross_depth=2,
-        cross_heads=2, voxel_channels=32, dec_depth=1, dec_heads=4, mask_pool="patch",
+        img_size=128,
+        patch_size=16,
+        enc_dim=128,
+        enc_depth=4,
+        enc_heads=2,
+        cross_depth=2,
+        cross_heads=2,
+        voxel_channels=32,
+        dec_depth=1,
+        dec_heads=4,
+        mask_pool="patch",
     ),  # fmt: skip
 }
 
@@ -428,9 +440,17 @@ def dvmnet_loss(
             B, _, S, _ = tgt.shape
             n = S // patch
             # (B, N, p, p, 4) <- (B, 4, n p, n p)
-            t = tgt.reshape(B, 4, n, patch, n, patch).permute(0, 2, 4, 3, 5, 1).reshape(B, n * n, patch, patch, 4)
+            t = (
+                tgt.reshape(B, 4, n, patch, n, patch)
+                .permute(0, 2, 4, 3, 5, 1)
+                .reshape(B, n * n, patch, patch, 4)
+            )
             p = pred.reshape(B, n * n, patch, patch, 4)
-            l_ae = l_ae + F.mse_loss(p[..., :3], t[..., :3]) + F.binary_cross_entropy_with_logits(p[..., 3], t[..., 3])
+            l_ae = (
+                l_ae
+                + F.mse_loss(p[..., :3], t[..., :3])
+                + F.binary_cross_entropy_with_logits(p[..., 3], t[..., 3])
+            )
         logs["ae"] = float(l_ae.detach())
         loss = loss + ae_weight * l_ae
     return loss, logs
@@ -453,4 +473,3 @@ def normalise_images(x: Tensor) -> Tensor:
 
 def count_params(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
-

@@ -93,13 +93,19 @@ def normalise_mesh(src: Path, dst: Path) -> np.ndarray | None:
     N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
     if UV is None:
         d = V / np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-12)
-        UV = np.stack([0.5 + np.arctan2(d[:, 0], d[:, 2]) / (2 * np.pi), 0.5 + np.arcsin(np.clip(d[:, 1], -1, 1)) / np.pi], 1)
+        UV = np.stack(
+            [
+                0.5 + np.arctan2(d[:, 0], d[:, 2]) / (2 * np.pi),
+                0.5 + np.arcsin(np.clip(d[:, 1], -1, 1)) / np.pi,
+            ],
+            1,
+        )
         FT = F
     lines = [f"v {a:.6f} {b:.6f} {c:.6f}" for a, b, c in V]
     lines += [f"vt {a:.6f} {b:.6f}" for a, b in UV]
     lines += [f"vn {a:.6f} {b:.6f} {c:.6f}" for a, b, c in N]
     lines += [
-        f"f {f[0]+1}/{t[0]+1}/{f[0]+1} {f[1]+1}/{t[1]+1}/{f[1]+1} {f[2]+1}/{t[2]+1}/{f[2]+1}"
+        "f " + " ".join(f"{f[k] + 1}/{t[k] + 1}/{f[k] + 1}" for k in range(3))
         for f, t in zip(F, FT, strict=True)
     ]
     dst.parent.mkdir(parents=True, exist_ok=True)

@@ -91,7 +91,12 @@ def make_textures(folder: Path, n: int, seed: int, size: int = 128) -> list[Path
                 t = np.maximum(t, ((xx - cx) ** 2 + (yy - cy) ** 2 < r * r).astype(float))
         else:
             small = rng.uniform(0, 1, (8, 8))
-            t = np.asarray(Image.fromarray((small * 255).astype(np.uint8)).resize((size, size), Image.BICUBIC)) / 255
+            t = (
+                np.asarray(
+                    Image.fromarray((small * 255).astype(np.uint8)).resize((size, size), Image.BICUBIC)
+                )
+                / 255
+            )
         img = (c1[None, None] * t[..., None] + c2[None, None] * (1 - t[..., None])) * 255
         Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(path)
     return out
@@ -107,7 +112,15 @@ def make_backgrounds(n: int, size: int, rng: np.random.Generator) -> list[np.nda
         g = (xx * np.cos(th) + yy * np.sin(th) + 1.5) / 3.0
         img = a[None, None] * g[..., None] + b[None, None] * (1 - g[..., None])
         small = rng.normal(0, 0.08, (16, 16, 3))
-        img += np.asarray(Image.fromarray(((small + 0.5).clip(0, 1) * 255).astype(np.uint8)).resize((size, size), Image.BICUBIC)) / 255 - 0.5  # noqa: E501
+        img += (
+            np.asarray(
+                Image.fromarray(((small + 0.5).clip(0, 1) * 255).astype(np.uint8)).resize(
+                    (size, size), Image.BICUBIC
+                )
+            )
+            / 255
+            - 0.5
+        )  # noqa: E501
         for _ in range(rng.integers(0, 5)):
             x0, y0 = rng.uniform(0, 1, 2)
             w, h = rng.uniform(0.05, 0.4, 2)
@@ -184,7 +197,11 @@ class _Worker:
 
     def __init__(self, out: Path, cfg: SynthConfig, assets: dict):
         self.out, self.cfg = out, cfg
-        self.objects, self.textures, self.distractors = assets["objects"], assets["textures"], assets["distractors"]
+        self.objects, self.textures, self.distractors = (
+            assets["objects"],
+            assets["textures"],
+            assets["distractors"],
+        )
         self.r = Renderer()
 
     def appearance(self, rng: np.random.Generator, asset: MeshAsset) -> dict:
@@ -262,7 +279,12 @@ class _Worker:
             box = _box(labels == i)
             if box is not None:
                 targets.append({**m, "bbox": box, "R": obs[i]["R"].tolist(), "t": obs[i]["t"].tolist()})
-        return {"id": f"scene-{task:04d}", "image": f"scenes/{task:04d}.png", "K": K.tolist(), "targets": targets}
+        return {
+            "id": f"scene-{task:04d}",
+            "image": f"scenes/{task:04d}.png",
+            "K": K.tolist(),
+            "targets": targets,
+        }
 
 
 _W: _Worker | None = None

@@ -108,7 +108,9 @@ class Renderer:
         for ob in objects:
             b = self.body(ob["mesh"], ob.get("scale", 1.0))
             q = Rotation.from_matrix(np.asarray(ob["R"], dtype=np.float64)).as_quat()  # xyzw
-            p.resetBasePositionAndOrientation(b, list(map(float, ob["t"])), q.tolist(), physicsClientId=self.cid)
+            p.resetBasePositionAndOrientation(
+                b, list(map(float, ob["t"])), q.tolist(), physicsClientId=self.cid
+            )
             kw = {"rgbaColor": list(ob.get("rgba", (1, 1, 1, 1)))}
             tex = ob.get("texture")
             kw["textureUniqueId"] = self.texture(tex) if tex is not None else -1

@@ -109,7 +109,8 @@ class PairSampler:
             Rc.append(dR)
         out = {
             "ref": torch.from_numpy(np.stack(refs)), "query": torch.from_numpy(np.stack(qs)),
-            "ref_mask": torch.from_numpy(np.stack(mr)).float() / 255, "query_mask": torch.from_numpy(np.stack(mq)).float() / 255,
+            "ref_mask": torch.from_numpy(np.stack(mr)).float() / 255,
+            "query_mask": torch.from_numpy(np.stack(mq)).float() / 255,
             "R": torch.from_numpy(np.stack(Rs)).float(), "R_cam": torch.from_numpy(np.stack(Rc)).float(),
         }  # fmt: skip
         if jitter and self.colour > 0:

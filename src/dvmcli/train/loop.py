@@ -139,7 +139,9 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    device = torch.device(
+        f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+    )
     torch.manual_seed(cfg.seed + rank)
     mcfg: DVMNetConfig = replace(CONFIGS[cfg.model], **cfg.model_overrides)
     out = Path(cfg.out)
