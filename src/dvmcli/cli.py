@@ -300,6 +300,105 @@ def viz(result: Path, output: Path | None) -> None:
     _console().print(f"wrote {n} overlays to {folder}")
 
 
+# -------------------------------------------------------------------- eval
+@cli.command(name="eval")
+@click.option("--pairs", type=click.Path(path_type=Path, dir_okay=False), default=None, help="Pairs file.")
+@click.option(
+    "--gt", type=click.Path(path_type=Path, dir_okay=False), default=None, help="gt.jsonl for --pairs."
+)
+@click.option(
+    "--bop", type=click.Path(path_type=Path, file_okay=False), default=None, help="A BOP scene folder."
+)
+@click.option("--multiview", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="A folder with cameras.jsonl (one static object).")  # fmt: skip
+@click.option("--results", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Score these results instead of running the estimator.")  # fmt: skip
+@click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="Report JSON.")  # fmt: skip
+@click.option("--plot", type=click.Path(path_type=Path, dir_okay=False), default=None, help="Histogram PNG.")
+@click.option("--save-results", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Also write the estimates (JSONL).")  # fmt: skip
+@click.option(
+    "--num-pairs", type=click.IntRange(1), default=100, show_default=True, help="BOP/multi-view pairs."
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Pair sampling seed (BOP/multi-view).")
+@click.option(
+    "--symmetric", type=click.Choice(["ignore", "exclude", "aware"]), default="ignore", show_default=True
+)
+@click.option("--no-boxes", is_flag=True, help="Drop the pairs' query boxes, so the detector runs.")
+@click.option("--limit", type=click.IntRange(1), default=None, help="Only the first N pairs.")
+@click.option("--name", default=None, help="Label of the method in the report.")
+@estimation_options
+def eval_cmd(pairs, gt, bop, multiview, results, output, plot, save_results, num_pairs, seed, symmetric,
+             no_boxes, limit, name, weights, detector, rotation, device) -> None:  # fmt: skip
+    """Score the estimator (or given results) against ground truth, beside the identity baseline."""
+    from dvmcli.eval.datasets import bop_pairs, load_gt, multiview_pairs
+    from dvmcli.eval.metrics import score
+    from dvmcli.eval.report import plot_histogram, run_pairs, write_report
+    from dvmcli.io.results import load_results
+
+    sources = [x is not None for x in (pairs, bop, multiview)]
+    if sum(sources) != 1:
+        raise click.UsageError("give exactly one of --pairs (with --gt), --bop or --multiview")
+    if pairs is not None:
+        if gt is None:
+            raise click.UsageError("--pairs needs --gt")
+        if not pairs.is_file():
+            raise InputError(f"pairs file not found: {pairs}")
+        base = pairs.resolve().parent
+        rows = [json.loads(x) for x in pairs.read_text().splitlines() if x.strip()]
+        gts = load_gt(gt)
+    elif bop is not None:
+        rows, gts = bop_pairs(bop, num_pairs, seed)
+        base = bop.resolve()
+    else:
+        rows, gts = multiview_pairs(multiview, num_pairs, seed)
+        base = multiview.resolve()
+    if limit:
+        rows = rows[:limit]
+        keep = {str(r.get("id")) for r in rows}
+        gts = [g for g in gts if str(g["id"]) in keep]
+    if no_boxes:
+        rows = [{k: v for k, v in r.items() if k != "bbox"} for r in rows]
+    if results is not None:
+        res = load_results(results)
+        label = name or "results"
+    else:
+        est = _estimator(weights, detector, rotation, device)
+        label = name or est.rotation.name
+        with _progress() as progress:
+            task = progress.add_task(f"eval {label}", total=len(rows))
+            res = run_pairs(est, rows, base, lambda: progress.advance(task))
+        if save_results is not None:
+            from dvmcli.io.results import atomic_write_text, dumps
+
+            atomic_write_text(save_results, "".join(dumps(r) + "\n" for r in res))
+    rep = score(res, gts, symmetric)
+    rep["name"] = label
+    rep["source"] = str(pairs or bop or multiview)
+    write_report(rep, output)
+    if plot is not None:
+        plot_histogram(rep, plot)
+    from rich.table import Table
+
+    t = Table(
+        title=f"rotation error on {rep['source']} ({rep['method']['n']} pairs, {rep['failures']} failed)"
+    )
+    for col in ("method", "mean deg", "median deg", "Acc@15", "Acc@30"):
+        t.add_column(col)
+    for lab, m in ((label, rep["method"]), ("identity", rep["identity_baseline"])):
+        if m["n"]:
+            t.add_row(
+                lab,
+                f"{m['mean_deg']:.1f}",
+                f"{m['median_deg']:.1f}",
+                f"{m['acc15']:.2f}",
+                f"{m['acc30']:.2f}",
+            )
+    _console().print(t)
+    _console().print(f"wrote {output}" + (f" and {plot}" if plot else ""))
+
+
 # ------------------------------------------------------------------- synth
 @cli.command()
 @click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))

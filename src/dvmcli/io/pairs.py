@@ -14,7 +14,7 @@ import numpy as np
 from dvmcli.errors import InputError
 from dvmcli.io.intrinsics import parse_K
 
-__all__ = ["PairSpec", "parse_box", "parse_rotation", "read_pairs"]
+__all__ = ["PairSpec", "parse_box", "parse_pair", "parse_rotation", "read_pairs"]
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,8 @@ def parse_rotation(value: Any, base_dir: Path | None = None, what: str = "ref_ro
     return R
 
 
-def _spec(obj: Any, base: Path, lineno: int) -> PairSpec:
+def parse_pair(obj: Any, base: Path, lineno: int = 0) -> PairSpec:
+    """One pairs-file object to a :class:`PairSpec`; paths relative to ``base``."""
     if not isinstance(obj, dict):
         raise InputError("expected a JSON object")
     for key in ("ref", "query"):
@@ -159,6 +160,6 @@ def read_pairs(path: str | Path) -> Iterator[tuple[int, PairSpec | InputError, s
         if isinstance(obj, dict) and isinstance(obj.get("id"), (str, int)):
             raw_id = str(obj["id"])
         try:
-            yield lineno, _spec(obj, base, lineno), raw_id
+            yield lineno, parse_pair(obj, base, lineno), raw_id
         except InputError as exc:
             yield lineno, InputError(f"{p.name}:{lineno}: {exc}"), raw_id

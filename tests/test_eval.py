@@ -1,0 +1,142 @@
+"""Metrics against hand-computed values; BOP and multi-view readers on sets built here."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from dvmcli.cli import cli
+from dvmcli.errors import InputError
+from dvmcli.eval.datasets import bop_pairs, load_gt, multiview_pairs
+from dvmcli.eval.metrics import box_iou, rotation_error_deg, score, summarise, symmetric_rotation_error_deg
+
+from .conftest import EXAMPLES
+
+
+def rz(deg):
+    return Rotation.from_euler("z", deg, degrees=True).as_matrix()
+
+
+def test_rotation_error_and_summary():
+    assert rotation_error_deg(rz(10), rz(40)) == pytest.approx(30)
+    assert rotation_error_deg(np.eye(3), np.eye(3)) == 0
+    s = summarise([5, 10, 20, 40])
+    assert s == {"n": 4, "mean_deg": 18.75, "median_deg": 15.0, "acc15": 0.5, "acc30": 0.75}
+    assert summarise([])["mean_deg"] is None
+
+
+def test_iou():
+    assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == 1
+    assert box_iou([0, 0, 10, 10], [5, 0, 15, 10]) == pytest.approx(1 / 3)
+    assert box_iou([0, 0, 1, 1], [2, 2, 3, 3]) == 0
+
+
+def test_symmetry_aware_error():
+    S = rz(180)  # a 2-fold symmetry about z
+    R_r, R_q = np.eye(3), rz(30)
+    assert symmetric_rotation_error_deg(R_q @ S, R_r, R_q, [np.eye(3), S]) == pytest.approx(0, abs=1e-6)
+
+
+def test_score_counts_failures_and_baseline():
+    gts = [{"id": "a", "R_delta": rz(20).tolist(), "object": "o"}, {"id": "b", "R_delta": rz(90).tolist()}]
+    res = [
+        {"id": "a", "rotation": {"matrix": rz(25).tolist()}, "translation": {"direction": [0, 0, 1]},
+         "bbox": {"source": "given"}},
+        {"id": "b", "error": "boom"},
+    ]  # fmt: skip
+    rep = score(res, gts)
+    assert rep["method"]["n"] == 1 and rep["method"]["mean_deg"] == pytest.approx(5)
+    assert rep["identity_baseline"]["mean_deg"] == pytest.approx(55)
+    assert rep["failures"] == 1 and rep["per_object"]["o"]["n"] == 1
+    sym = [{**gts[0], "symmetries": [np.eye(3).tolist()]}]
+    assert score(res, sym, "exclude")["excluded_symmetric"] == 1
+    with pytest.raises(ValueError, match="valid: aware"):
+        score(res, gts, "maybe")
+
+
+def _bop_scene(tmp_path):
+    """Three images of one object (and a second object twice), BOP layout."""
+    scene = tmp_path / "000001"
+    (scene / "rgb").mkdir(parents=True)
+    gt, cam, info = {}, {}, {}
+    K = [500.0, 0, 64, 0, 500.0, 64, 0, 0, 1]
+    for i in range(3):
+        Image.fromarray(np.full((128, 128, 3), 40 * i, np.uint8)).save(scene / "rgb" / f"{i:06d}.png")
+        anns = [
+            {"obj_id": 1, "cam_R_m2c": rz(30 * i).reshape(-1).tolist(), "cam_t_m2c": [0, 0, 500 + 10 * i]}
+        ]
+        infos = [{"bbox_obj": [30, 30, 60, 60], "visib_fract": 0.9}]
+        if i < 2:
+            anns.append({"obj_id": 2, "cam_R_m2c": np.eye(3).reshape(-1).tolist(), "cam_t_m2c": [0, 0, 400]})
+            infos.append({"bbox_obj": [0, 0, 20, 20], "visib_fract": 0.9})
+        gt[str(i)], cam[str(i)], info[str(i)] = anns, {"cam_K": K}, infos
+    for name, obj in (("scene_gt", gt), ("scene_camera", cam), ("scene_gt_info", info)):
+        (scene / f"{name}.json").write_text(json.dumps(obj))
+    (tmp_path / "models_info.json").write_text(
+        json.dumps({"2": {"symmetries_continuous": [{"axis": [0, 0, 1]}]}})
+    )
+    return scene
+
+
+def test_bop_pairs(tmp_path):
+    scene = _bop_scene(tmp_path)
+    pairs, gts = bop_pairs(scene, n_pairs=6, seed=0)
+    assert len(pairs) == 6 and pairs == bop_pairs(scene, n_pairs=6, seed=0)[0]
+    g = gts[0]
+    a = int(pairs[0]["ref"][-10:-4])
+    b = int(pairs[0]["query"][-10:-4])
+    np.testing.assert_allclose(g["R_delta"], rz(30 * b) @ rz(30 * a).T, atol=1e-9)
+    assert pairs[0]["bbox"] == [30, 30, 90, 90] and pairs[0]["ref_depth"] == 500 + 10 * a
+    assert any("symmetries" in g for g in gts) and not all("symmetries" in g for g in gts)
+    with pytest.raises(InputError, match="not found"):
+        bop_pairs(tmp_path / "nope")
+
+
+def test_multiview_pairs(tmp_path):
+    for i in range(3):
+        Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(tmp_path / f"{i}.png")
+    K = [[30, 0, 16], [0, 30, 16], [0, 0, 1]]
+    lines = [json.dumps({"image": f"{i}.png", "R": rz(10 * i).tolist(), "K": K}) for i in range(3)]
+    (tmp_path / "cameras.jsonl").write_text("\n".join(lines))
+    pairs, gts = multiview_pairs(tmp_path, n_pairs=4, seed=1)
+    assert len(pairs) == 4
+    angle = rotation_error_deg(gts[0]["R_delta"], np.eye(3))
+    assert angle in (pytest.approx(10), pytest.approx(20))
+    with pytest.raises(InputError, match="cameras.jsonl"):
+        multiview_pairs(tmp_path / "x")
+
+
+def test_load_gt_validates(tmp_path):
+    (tmp_path / "g.jsonl").write_text('{"id": "a", "R_delta": [[1,0,0],[0,1,0],[0,0,1]]}\n{"id": "b"}\n')
+    with pytest.raises(InputError, match=":2:"):
+        load_gt(tmp_path / "g.jsonl")
+
+
+def test_eval_cli_on_examples(tmp_path):
+    r = CliRunner().invoke(cli, ["eval", "--pairs", str(EXAMPLES / "pairs.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl"),
+                                 "-o", str(tmp_path / "r.json"), "--plot", str(tmp_path / "h.png"),
+                                 "--save-results", str(tmp_path / "res.jsonl")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["method"]["n"] == 3 and rep["identity_baseline"]["mean_deg"] == pytest.approx(30, abs=0.1)
+    assert (tmp_path / "h.png").stat().st_size > 1000
+    # Scoring saved results gives the same numbers without rerunning.
+    r2 = CliRunner().invoke(cli, ["eval", "--pairs", str(EXAMPLES / "pairs.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl"),
+                                  "--results", str(tmp_path / "res.jsonl"), "-o", str(tmp_path / "r2.json")])  # fmt: skip
+    assert r2.exit_code == 0
+    assert json.loads((tmp_path / "r2.json").read_text())["method"] == rep["method"]
+
+
+def test_eval_bop_cli(tmp_path):
+    scene = _bop_scene(tmp_path)
+    r = CliRunner().invoke(cli, ["eval", "--bop", str(scene), "--num-pairs", "3", "-o", str(tmp_path / "r.json"),
+                                 "--symmetric", "aware"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "r.json").read_text())["method"]["n"] == 3
+    r = CliRunner().invoke(cli, ["eval", "-o", str(tmp_path / "r.json")])
+    assert r.exit_code == 2

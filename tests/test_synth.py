@@ -1,0 +1,103 @@
+"""The renderer's ground truth and the data engine's promises (split, determinism)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from dvmcli.cli import cli
+from dvmcli.synth.assets import named_meshes, object_split, procedural_meshes
+from dvmcli.synth.dataset import SynthConfig, colour_name, synthesise
+from dvmcli.synth.render import Renderer
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    r = Renderer()
+    yield r
+    r.close()
+
+
+@pytest.mark.parametrize("name", ["duck", "proc-001"])
+def test_projected_mesh_matches_rendered_mask(tmp_path, renderer, name):
+    """Vertices projected with our (R, t, K) land on the rendered silhouette."""
+    from scipy.spatial.transform import Rotation
+
+    asset = (named_meshes(["duck"], tmp_path) if name == "duck" else procedural_meshes([1], tmp_path))[0]
+    K = np.array([[150.0, 0, 70], [0, 160, 58], [0, 0, 1]])
+    R = Rotation.random(random_state=3).as_matrix()
+    t = np.array([0.3, -0.2, 5.0])
+    rgb, labels = renderer.render(
+        [{"mesh": asset.obj_path, "R": R, "t": t, "texture": asset.texture}], K, 128, 120
+    )
+    mask = labels == 0
+    assert rgb.shape == (120, 128, 3) and mask.sum() > 200
+    X = asset.vertices @ R.T + t
+    uv = X @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    ys, xs = np.nonzero(mask)
+    # Silhouette box vs projected box: within 1.5 px on every side.
+    np.testing.assert_allclose(
+        [uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()],
+        [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1],
+        atol=1.5,
+    )
+    # Every vertex lies within 1.5 px of a silhouette pixel.
+    import cv2
+
+    dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+    ij = np.clip(np.floor(uv).astype(int), 0, [127, 119])
+    assert dist[ij[:, 1], ij[:, 0]].max() <= 1.5
+
+
+def test_split_is_disjoint_and_fixed():
+    tr, trn = object_split("train")
+    te, ten = object_split("test")
+    assert not set(tr) & set(te) and not set(trn) & set(ten)
+    assert len(tr) == 800 and len(te) == 200 and "duck" in ten
+    with pytest.raises(ValueError, match="valid names: test, train"):
+        object_split("val")
+
+
+def test_synthesise_is_deterministic_and_complete(tmp_path):
+    cfg = SynthConfig(
+        split="test", objects=3, views=3, pairs_per_object=2, size=64, scenes=1, workers=1, seed=5
+    )
+    a = synthesise(tmp_path / "a", cfg)
+    b = synthesise(tmp_path / "b", cfg)
+    assert a["views"] == b["views"] >= 6 and a["pairs"] == 6 and a["scenes"] == 1
+    for f in ("views.jsonl", "pairs.jsonl", "gt.jsonl", "scenes.jsonl"):
+        assert (tmp_path / "a" / f).read_text() == (tmp_path / "b" / f).read_text(), f
+    row = json.loads((tmp_path / "a" / "views.jsonl").read_text().splitlines()[0])
+    img_a = np.asarray(Image.open(tmp_path / "a" / row["image"]))
+    img_b = np.asarray(Image.open(tmp_path / "b" / row["image"]))
+    assert np.array_equal(img_a, img_b)
+    pair = json.loads((tmp_path / "a" / "pairs.jsonl").read_text().splitlines()[0])
+    gt = json.loads((tmp_path / "a" / "gt.jsonl").read_text().splitlines()[0])
+    assert pair["id"] == gt["id"] and {"ref", "query", "K", "bbox", "prompt"} <= set(pair)
+    R = np.asarray(gt["R_delta"])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    scene = json.loads((tmp_path / "a" / "scenes.jsonl").read_text())
+    assert scene["targets"] and all(t["prompt"] for t in scene["targets"])
+
+
+def test_two_workers_give_the_same_data(tmp_path):
+    base = dict(split="train", objects=2, views=2, pairs_per_object=1, size=48, seed=2)
+    synthesise(tmp_path / "one", SynthConfig(**base, workers=1))
+    synthesise(tmp_path / "two", SynthConfig(**base, workers=2))
+    assert (tmp_path / "one" / "views.jsonl").read_text() == (tmp_path / "two" / "views.jsonl").read_text()
+
+
+def test_synth_cli(tmp_path):
+    r = CliRunner().invoke(cli, ["synth", str(tmp_path / "s"), "--split", "test", "--objects", "2", "--views", "2",
+                                 "--size", "48", "--workers", "1"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "images/s" in r.stderr and (tmp_path / "s" / "meta.json").exists()
+
+
+def test_colour_names():
+    assert colour_name((0.9, 0.1, 0.1)) == "red" and colour_name((0.1, 0.2, 0.9)) == "blue"
