@@ -45,10 +45,14 @@ def test_symmetry_aware_error():
 def test_score_counts_failures_and_baseline():
     gts = [{"id": "a", "R_delta": rz(20).tolist(), "object": "o"}, {"id": "b", "R_delta": rz(90).tolist()}]
     res = [
-        {"id": "a", "rotation": {"matrix": rz(25).tolist()}, "translation": {"direction": [0, 0, 1]},
-         "bbox": {"source": "given"}},
+        {
+            "id": "a",
+            "rotation": {"matrix": rz(25).tolist()},
+            "translation": {"direction": [0, 0, 1]},
+            "bbox": {"source": "given"},
+        },
         {"id": "b", "error": "boom"},
-    ]  # fmt: skip
+    ]
     rep = score(res, gts)
     assert rep["method"]["n"] == 1 and rep["method"]["mean_deg"] == pytest.approx(5)
     assert rep["identity_baseline"]["mean_deg"] == pytest.approx(55)
@@ -118,24 +122,61 @@ def test_load_gt_validates(tmp_path):
 
 
 def test_eval_cli_on_examples(tmp_path):
-    r = CliRunner().invoke(cli, ["eval", "--pairs", str(EXAMPLES / "pairs.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl"),
-                                 "-o", str(tmp_path / "r.json"), "--plot", str(tmp_path / "h.png"),
-                                 "--save-results", str(tmp_path / "res.jsonl")])  # fmt: skip
+    r = CliRunner().invoke(
+        cli,
+        [
+            "eval",
+            "--pairs",
+            str(EXAMPLES / "pairs.jsonl"),
+            "--gt",
+            str(EXAMPLES / "gt.jsonl"),
+            "-o",
+            str(tmp_path / "r.json"),
+            "--plot",
+            str(tmp_path / "h.png"),
+            "--save-results",
+            str(tmp_path / "res.jsonl"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["method"]["n"] == 3 and rep["identity_baseline"]["mean_deg"] == pytest.approx(30, abs=0.1)
     assert (tmp_path / "h.png").stat().st_size > 1000
     # Scoring saved results gives the same numbers without rerunning.
-    r2 = CliRunner().invoke(cli, ["eval", "--pairs", str(EXAMPLES / "pairs.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl"),
-                                  "--results", str(tmp_path / "res.jsonl"), "-o", str(tmp_path / "r2.json")])  # fmt: skip
+    r2 = CliRunner().invoke(
+        cli,
+        [
+            "eval",
+            "--pairs",
+            str(EXAMPLES / "pairs.jsonl"),
+            "--gt",
+            str(EXAMPLES / "gt.jsonl"),
+            "--results",
+            str(tmp_path / "res.jsonl"),
+            "-o",
+            str(tmp_path / "r2.json"),
+        ],
+    )
     assert r2.exit_code == 0
     assert json.loads((tmp_path / "r2.json").read_text())["method"] == rep["method"]
 
 
 def test_eval_bop_cli(tmp_path):
     scene = _bop_scene(tmp_path)
-    r = CliRunner().invoke(cli, ["eval", "--bop", str(scene), "--num-pairs", "3", "-o", str(tmp_path / "r.json"),
-                                 "--symmetric", "aware"])  # fmt: skip
+    r = CliRunner().invoke(
+        cli,
+        [
+            "eval",
+            "--bop",
+            str(scene),
+            "--num-pairs",
+            "3",
+            "-o",
+            str(tmp_path / "r.json"),
+            "--symmetric",
+            "aware",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "r.json").read_text())["method"]["n"] == 3
     r = CliRunner().invoke(cli, ["eval", "-o", str(tmp_path / "r.json")])

@@ -93,8 +93,23 @@ def test_two_workers_give_the_same_data(tmp_path):
 
 
 def test_synth_cli(tmp_path):
-    r = CliRunner().invoke(cli, ["synth", str(tmp_path / "s"), "--split", "test", "--objects", "2", "--views", "2",
-                                 "--size", "48", "--workers", "1"])  # fmt: skip
+    r = CliRunner().invoke(
+        cli,
+        [
+            "synth",
+            str(tmp_path / "s"),
+            "--split",
+            "test",
+            "--objects",
+            "2",
+            "--views",
+            "2",
+            "--size",
+            "48",
+            "--workers",
+            "1",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "images/s" in r.stderr and (tmp_path / "s" / "meta.json").exists()
 

@@ -105,11 +105,16 @@ def bop_pairs(
             x, y, w, h = inf.get("bbox_obj", inf.get("bbox_visib", [0, 0, 0, 0]))
             if w <= 0 or h <= 0:
                 continue
-            by_obj.setdefault(int(a["obj_id"]), []).append({
-                "image": str(files[0]), "R": np.asarray(a["cam_R_m2c"], float).reshape(3, 3),
-                "t": np.asarray(a["cam_t_m2c"], float), "K": np.asarray(cam[im_id]["cam_K"], float).reshape(3, 3),
-                "bbox": [float(x), float(y), float(x + w), float(y + h)], "im": int(im_id),
-            })  # fmt: skip
+            by_obj.setdefault(int(a["obj_id"]), []).append(
+                {
+                    "image": str(files[0]),
+                    "R": np.asarray(a["cam_R_m2c"], float).reshape(3, 3),
+                    "t": np.asarray(a["cam_t_m2c"], float),
+                    "K": np.asarray(cam[im_id]["cam_K"], float).reshape(3, 3),
+                    "bbox": [float(x), float(y), float(x + w), float(y + h)],
+                    "im": int(im_id),
+                }
+            )
     rng = np.random.default_rng(seed)
     objs = sorted(o for o, v in by_obj.items() if len(v) >= 2)
     if not objs:
@@ -119,11 +124,28 @@ def bop_pairs(
         o = objs[k % len(objs)]
         a, b = (by_obj[o][int(i)] for i in rng.choice(len(by_obj[o]), 2, replace=False))
         pid = f"{scene.name}-obj{o:02d}-{a['im']:06d}-{b['im']:06d}-{k}"
-        pairs.append({"id": pid, "ref": a["image"], "query": b["image"], "K": b["K"].tolist(), "K_ref": a["K"].tolist(),
-                      "bbox": b["bbox"], "ref_bbox": a["bbox"], "ref_rotation": a["R"].tolist(),
-                      "ref_depth": float(a["t"][2])})  # fmt: skip
-        g = {"id": pid, "R_delta": (b["R"] @ a["R"].T).tolist(), "t_query": b["t"].tolist(), "bbox": b["bbox"],
-             "object": f"obj{o:02d}", "R_ref": a["R"].tolist(), "R_query": b["R"].tolist()}  # fmt: skip
+        pairs.append(
+            {
+                "id": pid,
+                "ref": a["image"],
+                "query": b["image"],
+                "K": b["K"].tolist(),
+                "K_ref": a["K"].tolist(),
+                "bbox": b["bbox"],
+                "ref_bbox": a["bbox"],
+                "ref_rotation": a["R"].tolist(),
+                "ref_depth": float(a["t"][2]),
+            }
+        )
+        g = {
+            "id": pid,
+            "R_delta": (b["R"] @ a["R"].T).tolist(),
+            "t_query": b["t"].tolist(),
+            "bbox": b["bbox"],
+            "object": f"obj{o:02d}",
+            "R_ref": a["R"].tolist(),
+            "R_query": b["R"].tolist(),
+        }
         syms = _symmetries(models.get(str(o), {}))
         if syms:
             g["symmetries"] = syms
