@@ -73,4 +73,4 @@ def load_image(path: str | Path) -> np.ndarray:
     h, w = arr.shape[:2]
     if min(h, w) < MIN_SIDE:
         raise InputError(f"image is {w}x{h} pixels, smaller than {MIN_SIDE} on a side: {p}")
-    return np.ascontiguousarray(arr)
+    return np.array(arr, dtype=np.uint8, order="C")  # a writable copy
