@@ -20,8 +20,10 @@ from dvmcli.rotation.weights import load_state_dict, resolve_weights
 
 from .conftest import shared_or_skip
 
-TINY = DVMNetConfig(img_size=32, patch_size=8, enc_dim=32, enc_depth=1, enc_heads=2, cross_depth=1, cross_heads=2,
-                    voxel_channels=8, dec_depth=1, dec_heads=2, mask_pool="patch")  # fmt: skip
+TINY = DVMNetConfig(
+    img_size=32, patch_size=8, enc_dim=32, enc_depth=1, enc_heads=2, cross_depth=1, cross_heads=2,
+    voxel_channels=8, dec_depth=1, dec_heads=2, mask_pool="patch",
+)  # fmt: skip
 GOLDEN = Path(__file__).parent / "data" / "golden_tiny.json"
 
 
