@@ -1,0 +1,81 @@
+"""Faults lose nothing: killed batches resume exactly once, ids cannot escape folders."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+from click.testing import CliRunner
+from PIL import Image
+
+from dvmcli.cli import cli
+from dvmcli.io.results import load_results
+
+from .conftest import EXAMPLES
+
+
+def _many_pairs(tmp_path, n):
+    ref = EXAMPLES / "duck" / "ref.png"
+    q = EXAMPLES / "duck" / "query.png"
+    lines = [json.dumps({"id": f"p{i:03d}", "ref": str(ref), "query": str(q), "bbox": [116, 49, 247, 171]})
+             for i in range(n)]  # fmt: skip
+    p = tmp_path / "pairs.jsonl"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_sigkill_then_resume_gives_every_id_once(tmp_path):
+    pairs = _many_pairs(tmp_path, 40)
+    out = tmp_path / "out.jsonl"
+    cmd = [sys.executable, "-m", "dvmcli", "batch", "--pairs", str(pairs), "-o", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    rng = np.random.default_rng()
+    target = int(rng.integers(1, 30))  # kill after a random number of finished lines
+    while time.time() < deadline:
+        if out.exists() and out.read_bytes().count(b"\n") >= target:
+            break
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    data = out.read_bytes()
+    assert data.count(b"\n") < 40, "the batch finished before it could be killed"
+    # Simulate the worst case too: a torn, half-written last line.
+    with open(out, "ab") as fh:
+        fh.write(b'{"id": "p999", "rotation": {"mat')
+    r = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    ids = [json.loads(line)["id"] for line in out.read_text().splitlines()]
+    assert sorted(ids) == [f"p{i:03d}" for i in range(40)]
+    assert len(load_results(out)) == 40
+
+
+def test_ids_cannot_write_outside_the_overlay_folder(tmp_path):
+    ref = str(EXAMPLES / "duck" / "ref.png")
+    q = str(EXAMPLES / "duck" / "query.png")
+    p = tmp_path / "sub" / "pairs.jsonl"
+    p.parent.mkdir()
+    p.write_text(json.dumps({"id": "../../evil", "ref": ref, "query": q}) + "\n"
+                 + json.dumps({"id": "/etc/passwd", "ref": ref, "query": q}) + "\n")  # fmt: skip
+    r = CliRunner().invoke(cli, ["batch", "--pairs", str(p), "-o", str(tmp_path / "o.jsonl"),
+                                 "--overlays", str(tmp_path / "ov")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    written = sorted(f.name for f in (tmp_path / "ov").iterdir())
+    assert written == ["etc_passwd.png", "evil.png"]
+    assert not (tmp_path / "evil.png").exists()
+
+
+def test_extreme_images_give_finite_results(tmp_path):
+    Image.fromarray(np.full((10, 3000, 3), 128, np.uint8)).save(tmp_path / "long.png")
+    Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(tmp_path / "black.png")
+    for a, b in (("long.png", "black.png"), ("black.png", "black.png")):
+        r = CliRunner().invoke(cli, ["estimate", str(tmp_path / a), str(tmp_path / b)])
+        assert r.exit_code == 0, r.output
+        d = json.loads(r.stdout)
+        assert d["confidence"] == 0.0 and d["warnings"]
+        assert np.all(np.isfinite(d["rotation"]["matrix"]))
