@@ -451,8 +451,9 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--seed", type=int, default=None)
 @click.option("--threads", type=click.IntRange(0), default=None)
 @click.option("--time-limit", "time_limit_s", type=float, default=None, help="Stop and save after seconds.")
+@click.option("--corr-weight", type=float, default=None, help="Weight of the voxel-correspondence loss.")
 def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
-          time_limit_s) -> None:  # fmt: skip
+          time_limit_s, corr_weight) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
     import dataclasses
 
@@ -472,7 +473,8 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
             raise InputError(f"{config_file}: unknown fields {sorted(unknown)}; valid: {sorted(valid)}")
     flags = {"data": tuple(map(str, data)) or None, "val_data": tuple(map(str, val_data)) or None,
              "out": str(out) if out else None, "model": model, "init": init, "steps": steps, "batch": batch,
-             "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s}  # fmt: skip
+             "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
+             "corr_weight": corr_weight}  # fmt: skip
     fields.update({k: v for k, v in flags.items() if v is not None})
     for key in ("data", "val_data"):
         if key in fields:

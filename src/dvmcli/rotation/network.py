@@ -420,15 +420,24 @@ class DVMNet(nn.Module):
 
 
 def dvmnet_loss(
-    out: ModelOutput, R_gt: Tensor, target_src: Tensor | None = None, target_tgt: Tensor | None = None,
-    ae_weight: float = 1.0, patch: int = 16,
-) -> tuple[Tensor, dict[str, float]]:  # fmt: skip
-    """L = L_rot + ae_weight * L_ae.
+    out: ModelOutput,
+    R_gt: Tensor,
+    target_src: Tensor | None = None,
+    target_tgt: Tensor | None = None,
+    ae_weight: float = 1.0,
+    patch: int = 16,
+    corr_weight: float = 0.0,
+    xyz: Tensor | None = None,
+) -> tuple[Tensor, dict[str, float]]:
+    """L = L_rot + ae_weight * L_ae (+ corr_weight * L_corr).
 
     ``L_rot``: L2 distance of the 6D representations (columns) of the predicted
     and true ``delta_R`` ``(B, 3, 3)``. ``L_ae``: MSE of the rebuilt masked
     object image plus binary cross-entropy of its mask; targets ``(B, 4, S, S)``
-    (RGB of the masked object in [0, 1], then the mask).
+    (RGB of the masked object in [0, 1], then the mask). ``L_corr`` (not in the
+    paper; off by default): the soft correspondence of every reference voxel
+    on the object should sit where the true rotation takes it, ``R_gt x``;
+    a dense signal that helps training from scratch. Needs ``xyz`` ``(3, L)``.
     """
     d = matrix_to_rotation_6d(out["rotation"], "columns") - matrix_to_rotation_6d(R_gt, "columns")
     l_rot = d.square().sum(-1).mean()
@@ -446,13 +455,19 @@ def dvmnet_loss(
                 .reshape(B, n * n, patch, patch, 4)
             )
             p = pred.reshape(B, n * n, patch, patch, 4)
-            l_ae = (
-                l_ae
-                + F.mse_loss(p[..., :3], t[..., :3])
-                + F.binary_cross_entropy_with_logits(p[..., 3], t[..., 3])
-            )
+            l_ae = l_ae + F.mse_loss(p[..., :3], t[..., :3])
+            l_ae = l_ae + F.binary_cross_entropy_with_logits(p[..., 3], t[..., 3])
         logs["ae"] = float(l_ae.detach())
         loss = loss + ae_weight * l_ae
+    if corr_weight > 0 and "src_corr" in out and target_src is not None and xyz is not None:
+        B, _, S, _ = target_src.shape
+        n = S // patch
+        m = F.avg_pool2d(target_src[:, 3:4], patch).reshape(B, n * n).repeat(1, n)  # (B, L), depth-replicated
+        want = R_gt.to(xyz.dtype) @ xyz  # (B, 3, L)
+        err = (out["src_corr"] - want).square().sum(1)
+        l_corr = (err * m).sum(-1).div(m.sum(-1).clamp_min(1e-6)).mean()
+        logs["corr"] = float(l_corr.detach())
+        loss = loss + corr_weight * l_corr
     return loss, logs
 
 

@@ -38,6 +38,7 @@ class TrainConfig:
     weight_decay: float = 0.05
     warmup: int = 200  # linear warm-up steps, then cosine decay to 5% of lr
     ae_weight: float = 1.0  # weight of the image + mask reconstruction loss L_ae
+    corr_weight: float = 0.0  # weight of the voxel-correspondence loss (not in the paper; 0: off)
     grad_clip: float = 1.0
     seed: int = 0
     threads: int = 0  # torch threads per process; 0: leave torch's default
@@ -91,7 +92,7 @@ def _plot(log: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     st = [r["step"] for r in log if "loss" in r]
-    for key in ("loss", "rot", "ae"):
+    for key in ("loss", "rot", "ae", "corr"):
         ys = [r[key] for r in log if key in r]
         if ys:
             ax[0].plot(st[: len(ys)], ys, label=key)
@@ -188,6 +189,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         loss, logs = dvmnet_loss(
             o, b["R"].to(device), _targets(b, "ref", "ref_mask").to(device),
             _targets(b, "query", "query_mask").to(device), cfg.ae_weight, mcfg.patch_size,
+            cfg.corr_weight, model.xyz,
         )  # fmt: skip
         opt.zero_grad(set_to_none=True)
         if torch.isfinite(loss):
