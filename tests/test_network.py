@@ -229,3 +229,17 @@ def test_dvmnet_backend_on_an_example(tmp_path):
     assert 0 <= d["confidence"] <= 1 and d["model"]["sha256"] and d["model"]["rotation"] == "dvmnet"
     R = np.asarray(d["rotation"]["matrix"])
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+
+
+def test_correspondence_loss_is_zero_for_perfect_matches():
+    from dvmcli.rotation.network import voxel_grid
+
+    xyz = voxel_grid(4)
+    R = torch.from_numpy(np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])).float()[None]
+    tgt = torch.ones(1, 4, 32, 32)
+    out = {"rotation": R, "src_corr": R @ xyz}
+    loss, logs = dvmnet_loss(out, R, tgt, tgt, ae_weight=0.0, patch=8, corr_weight=1.0, xyz=xyz)
+    assert logs["corr"] == pytest.approx(0, abs=1e-10) and float(loss) == pytest.approx(0, abs=1e-10)
+    out["src_corr"] = xyz  # identity matches against a 90-degree truth
+    _, logs = dvmnet_loss(out, R, tgt, tgt, ae_weight=0.0, patch=8, corr_weight=1.0, xyz=xyz)
+    assert logs["corr"] > 0.5

@@ -212,7 +212,14 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             log.append(rec)
             if progress:
                 progress(step, cfg.steps, rec)
-        over_time = cfg.time_limit_s and time.perf_counter() - t_start > cfg.time_limit_s
+        over_time = bool(cfg.time_limit_s) and time.perf_counter() - t_start > cfg.time_limit_s
+        if ddp:
+            # Every process must stop at the same step, or the others hang in all-reduce.
+            import torch.distributed as dist
+
+            flag = torch.tensor([int(over_time)], device=device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            over_time = bool(flag.item())
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps or over_time):
             _save_ckpt(ckpt, model, opt, step, sampler, log)
             _plot(log, out / "loss.png")
@@ -226,4 +233,4 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
 
         dist.barrier()
         dist.destroy_process_group()
-    return {"steps": step, "out": str(out), "last": log[-1] if log else None}
+    return {"steps": step, "out": str(out), "last": log[-1] if log else None, "model": model}

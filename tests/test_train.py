@@ -1,0 +1,87 @@
+"""Training: a few steps run and save, resume continues, DDP on gloo keeps replicas equal."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from click.testing import CliRunner
+
+from dvmcli.cli import cli
+from dvmcli.rotation.checkpoint import load_model
+from dvmcli.synth.dataset import SynthConfig, synthesise
+from dvmcli.train.loop import TrainConfig, train
+
+SMALL = {"enc_depth": 1, "cross_depth": 1, "dec_depth": 1, "img_size": 64}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("synth")
+    synthesise(d, SynthConfig(split="train", objects=3, views=3, size=64, workers=1, seed=3))
+    return d
+
+
+def test_train_saves_and_resumes(tmp_path, data):
+    cfg = TrainConfig(data=(str(data),), val_data=(str(data),), out=str(tmp_path / "run"), model_overrides=SMALL,
+                      steps=4, batch=2, log_every=2, val_every=4, val_pairs=4, ckpt_every=2, warmup=1,
+                      corr_weight=1.0)  # fmt: skip
+    s = train(cfg)
+    assert s["steps"] == 4
+    run = tmp_path / "run"
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [2, 4] and "val" in log[-1] and "corr" in log[-1]
+    assert (run / "loss.png").stat().st_size > 1000
+    m = load_model(run / "model.safetensors")
+    assert m.cfg.img_size == 64
+    s2 = train(TrainConfig(**{**cfg.__dict__, "steps": 6}))
+    assert s2["steps"] == 6
+    assert len((run / "log.jsonl").read_text().splitlines()) == 3
+
+
+def test_train_cli_validates(tmp_path, data):
+    r = CliRunner().invoke(cli, ["train", "--out", str(tmp_path / "r")])
+    assert r.exit_code == 2 and "no training data" in r.stderr
+    r = CliRunner().invoke(cli, ["train", "--data", str(data), "--set", "nope=1"])
+    assert r.exit_code == 2 and "FIELD=VALUE" in r.stderr
+    r = CliRunner().invoke(cli, ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "2",
+                                 "--batch", "2", "--set", "enc_depth=1", "--set", "img_size=64",
+                                 "--set", "head=regression"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert load_model(tmp_path / "r" / "model.safetensors").cfg.head == "regression"
+
+
+def _worker(rank, world, port, data, out, result_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank))
+    torch.set_num_threads(1)
+    cfg = TrainConfig(data=(data,), out=out, model_overrides=SMALL, steps=3, batch=2, log_every=1, ckpt_every=3,
+                      warmup=1)  # fmt: skip
+    s = train(cfg)
+    torch.save(
+        {k: v.detach().clone() for k, v in s["model"].state_dict().items()}, f"{result_dir}/rank{rank}.pt"
+    )
+
+
+def test_ddp_two_processes_on_gloo(tmp_path, data):
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    mp.spawn(_worker, args=(2, port, str(data), str(tmp_path / "run"), str(tmp_path)), nprocs=2, join=True)
+    a = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    b = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], msg=k)
+    # Rank 0's initial weights (seed 0) were broadcast, then both ranks took the same steps.
+    from dataclasses import replace
+
+    from dvmcli.rotation.network import CONFIGS, DVMNet
+
+    torch.manual_seed(0)
+    fresh = DVMNet(replace(CONFIGS["lite"], **SMALL)).state_dict()
+    assert not torch.equal(fresh["encoder_embed.weight"], a["encoder_embed.weight"])
+    assert (tmp_path / "run" / "model.safetensors").exists()
