@@ -27,9 +27,20 @@ def data(tmp_path_factory):
 
 
 def test_train_saves_and_resumes(tmp_path, data):
-    cfg = TrainConfig(data=(str(data),), val_data=(str(data),), out=str(tmp_path / "run"), model_overrides=SMALL,
-                      steps=4, batch=2, log_every=2, val_every=4, val_pairs=4, ckpt_every=2, warmup=1,
-                      corr_weight=1.0)  # fmt: skip
+    cfg = TrainConfig(
+        data=(str(data),),
+        val_data=(str(data),),
+        out=str(tmp_path / "run"),
+        model_overrides=SMALL,
+        steps=4,
+        batch=2,
+        log_every=2,
+        val_every=4,
+        val_pairs=4,
+        ckpt_every=2,
+        warmup=1,
+        corr_weight=1.0,
+    )
     s = train(cfg)
     assert s["steps"] == 4
     run = tmp_path / "run"
@@ -48,9 +59,26 @@ def test_train_cli_validates(tmp_path, data):
     assert r.exit_code == 2 and "no training data" in r.stderr
     r = CliRunner().invoke(cli, ["train", "--data", str(data), "--set", "nope=1"])
     assert r.exit_code == 2 and "FIELD=VALUE" in r.stderr
-    r = CliRunner().invoke(cli, ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "2",
-                                 "--batch", "2", "--set", "enc_depth=1", "--set", "img_size=64",
-                                 "--set", "head=regression"])  # fmt: skip
+    r = CliRunner().invoke(
+        cli,
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(tmp_path / "r"),
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--set",
+            "enc_depth=1",
+            "--set",
+            "img_size=64",
+            "--set",
+            "head=regression",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert load_model(tmp_path / "r" / "model.safetensors").cfg.head == "regression"
 
@@ -58,8 +86,9 @@ def test_train_cli_validates(tmp_path, data):
 def _worker(rank, world, port, data, out, result_dir):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank))
     torch.set_num_threads(1)
-    cfg = TrainConfig(data=(data,), out=out, model_overrides=SMALL, steps=3, batch=2, log_every=1, ckpt_every=3,
-                      warmup=1)  # fmt: skip
+    cfg = TrainConfig(
+        data=(data,), out=out, model_overrides=SMALL, steps=3, batch=2, log_every=1, ckpt_every=3, warmup=1
+    )
     s = train(cfg)
     torch.save(
         {k: v.detach().clone() for k, v in s["model"].state_dict().items()}, f"{result_dir}/rank{rank}.pt"
