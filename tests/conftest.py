@@ -20,3 +20,13 @@ def shared_or_skip(*parts: str) -> Path:
     if not p.exists():
         pytest.skip(f"{p} is absent (the shared folder sits beside the clone in CI)")
     return p
+
+
+try:
+    from hypothesis import settings
+
+    # Timing on this shared 2-core machine is too noisy for per-example deadlines.
+    settings.register_profile("dvm", deadline=None, max_examples=100)
+    settings.load_profile("dvm")
+except ImportError:  # pragma: no cover - hypothesis is a test extra
+    pass

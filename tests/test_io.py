@@ -232,3 +232,12 @@ def test_result_files(tmp_path):
     Path(tmp_path / "bad.jsonl").write_text('{"id": 1}\nnot json\n{"id": 2}\n')
     with pytest.raises(InputError, match=":2:"):
         load_results(tmp_path / "bad.jsonl")
+
+
+def test_inline_K_with_decimals_and_odd_paths():
+    np.testing.assert_allclose(parse_K("500.5,510.25,320.0,240.75")[0], [500.5, 0, 320.0])
+    for bad in ("x" * 5000, "a\x00b.json"):
+        with pytest.raises(InputError, match="not found"):
+            parse_K(bad)
+        with pytest.raises(InputError, match="not found"):
+            load_image(bad)

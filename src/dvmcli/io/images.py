@@ -8,6 +8,7 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from dvmcli.errors import InputError
+from dvmcli.io.paths import exists, is_dir
 
 __all__ = ["MIN_SIDE", "load_image", "to_rgb8"]
 
@@ -51,9 +52,9 @@ def load_image(path: str | Path) -> np.ndarray:
             smaller than ``MIN_SIDE`` pixels on a side.
     """
     p = Path(path)
-    if not p.exists():
+    if not exists(p):
         raise InputError(f"image not found: {p}")
-    if p.is_dir():
+    if is_dir(p):
         raise InputError(f"image path is a folder, not a file: {p}")
     if p.stat().st_size == 0:
         raise InputError(f"image file is empty: {p}")

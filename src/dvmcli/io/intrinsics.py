@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from dvmcli.errors import InputError
+from dvmcli.io.paths import is_file
 
 __all__ = ["default_K", "parse_K", "validate_K"]
 
@@ -87,7 +88,7 @@ def parse_K(value: Any, base_dir: str | Path | None = None, what: str = "K") -> 
         if not text:
             raise InputError(f"{what}: empty value")
         parts = text.split(",")
-        if len(parts) in (4, 9) and not Path(text).suffix:
+        if len(parts) in (4, 9):  # inline numbers win over a file of that odd name
             try:
                 nums = [float(p) for p in parts]
             except ValueError:
@@ -99,7 +100,7 @@ def parse_K(value: Any, base_dir: str | Path | None = None, what: str = "K") -> 
         path = Path(text)
         if base_dir is not None and not path.is_absolute():
             path = Path(base_dir) / path
-        if not path.is_file():
+        if not is_file(path):
             raise InputError(f"{what}: file not found: {path} (or give inline 'fx,fy,cx,cy')")
         try:
             obj = json.loads(path.read_text(encoding="utf-8"))

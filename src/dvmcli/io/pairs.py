@@ -13,6 +13,7 @@ import numpy as np
 
 from dvmcli.errors import InputError
 from dvmcli.io.intrinsics import parse_K
+from dvmcli.io.paths import exists, is_dir, is_file
 
 __all__ = ["PairSpec", "parse_box", "parse_pair", "parse_rotation", "read_pairs"]
 
@@ -65,8 +66,8 @@ def parse_rotation(value: Any, base_dir: Path | None = None, what: str = "ref_ro
         path = Path(value)
         if base_dir is not None and not path.is_absolute():
             path = base_dir / path
-        if not path.is_file():
-            if not path.exists() or path.is_dir():
+        if not is_file(path):
+            if not exists(path) or is_dir(path):
                 raise InputError(f"{what}: file not found: {path}")
         try:
             obj = json.loads(path.read_text(encoding="utf-8"))
@@ -141,7 +142,7 @@ def read_pairs(path: str | Path) -> Iterator[tuple[int, PairSpec | InputError, s
         InputError: the file itself is missing or unreadable.
     """
     p = Path(path)
-    if not p.is_file():
+    if not is_file(p):
         raise InputError(f"pairs file not found: {p}")
     base = p.resolve().parent
     try:
