@@ -452,8 +452,10 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--threads", type=click.IntRange(0), default=None)
 @click.option("--time-limit", "time_limit_s", type=float, default=None, help="Stop and save after seconds.")
 @click.option("--corr-weight", type=float, default=None, help="Weight of the voxel-correspondence loss.")
+@click.option("--curriculum", nargs=2, type=(float, int), default=None, metavar="START_DEG STEPS",
+              help="Grow the cap on pair rotation from START_DEG to 180 over STEPS.")  # fmt: skip
 def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
-          time_limit_s, corr_weight) -> None:  # fmt: skip
+          time_limit_s, corr_weight, curriculum) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
     import dataclasses
 
@@ -475,6 +477,8 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
              "out": str(out) if out else None, "model": model, "init": init, "steps": steps, "batch": batch,
              "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
              "corr_weight": corr_weight}  # fmt: skip
+    if curriculum is not None:
+        flags["curriculum_start_deg"], flags["curriculum_steps"] = curriculum
     fields.update({k: v for k, v in flags.items() if v is not None})
     for key in ("data", "val_data"):
         if key in fields:

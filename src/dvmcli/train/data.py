@@ -76,6 +76,13 @@ class PairSampler:
         self.rng = np.random.default_rng(seed)
         self.jitter = jitter  # box centre/size jitter, fraction of the box side
         self.colour = colour  # brightness/contrast jitter amplitude
+        self.max_angle_deg = 180.0  # curriculum cap on the pairs' relative rotation
+        # Relative rotation angles within each object's views, for the curriculum.
+        self._angles = []
+        for g in views.groups:
+            R = views.R[g]
+            tr = np.einsum("aij,bij->ab", R, R)  # trace(R_a R_b^T)
+            self._angles.append(np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1))))
 
     def _crop(self, i: int, jitter: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x0, y0, x1, y1 = self.v.boxes[i]
@@ -96,8 +103,14 @@ class PairSampler:
         crop-frame relative rotations, ``R_cam`` camera-frame ones."""
         refs, qs, mr, mq, Rs, Rc = [], [], [], [], [], []
         for _ in range(n):
-            g = self.v.groups[self.rng.integers(len(self.v.groups))]
-            a, b = self.rng.choice(g, 2, replace=False)
+            gi = int(self.rng.integers(len(self.v.groups)))
+            g = self.v.groups[gi]
+            ia = int(self.rng.integers(len(g)))
+            ang = self._angles[gi][ia].copy()
+            ang[ia] = np.inf
+            ok = np.flatnonzero(ang <= self.max_angle_deg)
+            ib = int(self.rng.choice(ok)) if len(ok) else int(np.argmin(ang))
+            a, b = g[ia], g[ib]
             ia, ma, Ra = self._crop(int(a), jitter)
             ib, mb, Rb = self._crop(int(b), jitter)
             dR = self.v.R[b] @ self.v.R[a].T

@@ -39,6 +39,8 @@ class TrainConfig:
     warmup: int = 200  # linear warm-up steps, then cosine decay to 5% of lr
     ae_weight: float = 1.0  # weight of the image + mask reconstruction loss L_ae
     corr_weight: float = 0.0  # weight of the voxel-correspondence loss (not in the paper; 0: off)
+    curriculum_start_deg: float = 180.0  # cap on pair rotation at step 0 (180: no curriculum)
+    curriculum_steps: int = 0  # steps over which the cap grows linearly to 180 degrees
     grad_clip: float = 1.0
     seed: int = 0
     threads: int = 0  # torch threads per process; 0: leave torch's default
@@ -183,6 +185,9 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     while step < cfg.steps:
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
+        if cfg.curriculum_steps > 0:
+            frac = min(1.0, step / cfg.curriculum_steps)
+            sampler.max_angle_deg = cfg.curriculum_start_deg + frac * (180.0 - cfg.curriculum_start_deg)
         b = sampler.batch(cfg.batch)
         ref, query = normalise_images(b["ref"]).to(device), normalise_images(b["query"]).to(device)
         o = net(ref, query)
@@ -205,7 +210,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             dt = time.perf_counter() - t_log
             rec = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
                    "lr": _lr(cfg, step - 1), "pairs_per_s": n_pairs / max(dt, 1e-9),
-                   "wall_s": time.perf_counter() - t_start}  # fmt: skip
+                   "wall_s": time.perf_counter() - t_start, "max_angle_deg": sampler.max_angle_deg}  # fmt: skip
             acc, t_log, n_pairs = {}, time.perf_counter(), 0
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 rec["val"] = evaluate_sampler(model, val, cfg.val_pairs)
