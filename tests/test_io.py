@@ -241,3 +241,14 @@ def test_inline_K_with_decimals_and_odd_paths():
             parse_K(bad)
         with pytest.raises(InputError, match="not found"):
             load_image(bad)
+
+
+def test_atomic_writes_keep_the_usual_file_mode(tmp_path):
+    import os
+
+    from dvmcli.io.results import atomic_write_text
+
+    atomic_write_text(tmp_path / "r.json", "{}")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "r.json").stat().st_mode & 0o777 == 0o666 & ~umask
