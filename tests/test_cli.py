@@ -183,3 +183,19 @@ def test_bad_files(tmp_path):
     )
     one_line_error(run("batch", "-o", tmp_path / "o.jsonl"), contains="either --pairs")
     one_line_error(run("estimate"), contains="Missing argument")
+
+
+def test_several_references(tmp_path):
+    g = gt("duck")
+    (tmp_path / "R.json").write_text(json.dumps({"R": g["ref_rotation"]}))
+    box = ",".join(map(str, g["bbox"]))
+    r = run("estimate", DUCK / "ref.png", DUCK / "query.png", "--ref", DUCK / "ref.png", "--ref-rotation",
+            tmp_path / "R.json", "--ref-rotation", tmp_path / "R.json", "--bbox", box, "--K", DUCK / "K.json")  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    d = json.loads(r.stdout)
+    validate_result(d)
+    assert any("averaged over 2 references" in w for w in d["warnings"])
+    Rq, dR = np.array(d["rotation"]["query_rotation"]), np.array(d["rotation"]["matrix"])
+    np.testing.assert_allclose(Rq, dR @ np.array(g["ref_rotation"]), atol=1e-9)
+    one_line_error(run("estimate", DUCK / "ref.png", DUCK / "query.png", "--ref", DUCK / "ref.png"),
+                   contains="as many --ref-rotation")  # fmt: skip

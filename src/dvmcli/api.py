@@ -14,14 +14,19 @@ from dvmcli.config import EstimatorConfig
 from dvmcli.crop import crop_square
 from dvmcli.detect import Detection, check_box_in_image, get_detector
 from dvmcli.errors import InputError
-from dvmcli.geometry import geodesic_angle_deg, matrix_to_quaternion
+from dvmcli.geometry import (
+    average_rotations_6d,
+    average_rotations_chordal,
+    geodesic_angle_deg,
+    matrix_to_quaternion,
+)
 from dvmcli.io.images import load_image
 from dvmcli.io.intrinsics import default_K, parse_K
 from dvmcli.io.pairs import parse_box, parse_rotation
 from dvmcli.rotation import RotationBackend, get_rotation_backend
 from dvmcli.translation import TranslationEstimate, estimate_translation
 
-__all__ = ["Estimator", "PoseResult"]
+__all__ = ["Estimator", "PoseResult", "Reference"]
 
 ImageLike = str | Path | np.ndarray
 
@@ -91,6 +96,17 @@ class PoseResult:
             "K_ref": _floats(self.K_ref),
             "ref_rotation": None if self.ref_rotation is None else _floats(self.ref_rotation),
         }
+
+
+@dataclass(frozen=True)
+class Reference:
+    """One reference view for :meth:`Estimator.estimate_multi`."""
+
+    image: ImageLike  # path or (H, W, 3) uint8 RGB
+    rotation: Any  # (3,3) R_r, object -> this reference camera (needed to combine references)
+    bbox: Any = None  # object box in this image, xyxy px; None: the image is an object crop
+    K: Any = None  # intrinsics of this image; None: as the query's when sizes match, else default
+    depth: float | None = None  # object depth in this view, for a metric translation
 
 
 def _image(x: ImageLike, what: str) -> tuple[np.ndarray, str]:
@@ -236,3 +252,54 @@ class Estimator:
             timings_ms={"detect": detect_ms, "rotation": rotation_ms, "total": total_ms},
             model=model, K=Kq, K_ref=Kr, ref_rotation=R_r, warnings=tuple(warnings),
         )  # fmt: skip
+
+    def estimate_multi(
+        self,
+        refs: list[Reference],
+        query: ImageLike,
+        *,
+        prompt: str | None = None,
+        K: Any = None,
+        bbox: Any = None,
+        id: str = "pair",
+        average: str = "6d",
+    ) -> PoseResult:
+        """Pose of the query from several references with known rotations.
+
+        Each reference ``k`` gives ``R_q^k = delta_R_k R_r^k``; these are averaged
+        (``average="6d"``: the paper's mean of 6D representations, weighted by
+        confidence; ``"chordal"``: the chordal L2 mean). The result's ``delta_R``
+        is relative to the first reference, ``delta_R = R_q R_r1^T``.
+        """
+        if not refs:
+            raise InputError("no reference given")
+        if average not in ("6d", "chordal"):
+            raise ValueError(f"unknown rotation average {average!r}; valid: 6d, chordal")
+        if any(r.rotation is None for r in refs):
+            raise InputError(
+                "several references need each reference's rotation (--ref-rotation per reference)"
+            )
+        parts = [
+            self(r.image, query, prompt=prompt, K=K, K_ref=r.K, bbox=bbox, ref_bbox=r.bbox,
+                 ref_rotation=r.rotation, ref_depth=r.depth, id=id)
+            for r in refs
+        ]  # fmt: skip
+        if len(parts) == 1:
+            return parts[0]
+        Rq = torch.as_tensor(np.stack([p.query_rotation for p in parts]), dtype=torch.float64)
+        w = torch.tensor([max(p.confidence, 1e-3) for p in parts], dtype=torch.float64)
+        mean = (average_rotations_6d if average == "6d" else average_rotations_chordal)(Rq, w).numpy()
+        first = parts[0]
+        spread = float(geodesic_angle_deg(Rq, torch.as_tensor(mean).expand_as(Rq)).max())
+        warnings = [*first.warnings, f"query rotation averaged over {len(parts)} references ({average} mean)"]
+        if spread > 45:
+            warnings.append(f"references disagree by up to {spread:.0f} deg; rotation unreliable")
+        timings = {k: sum(p.timings_ms[k] for p in parts) for k in first.timings_ms}
+        return replace(
+            first,
+            delta_R=mean @ first.ref_rotation.T,
+            query_rotation=mean,
+            confidence=float(np.mean([p.confidence for p in parts])) * (0.5 if spread > 45 else 1.0),
+            timings_ms=timings,
+            warnings=tuple(warnings),
+        )

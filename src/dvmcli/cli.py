@@ -107,21 +107,42 @@ def cli(ctx: click.Context, debug: bool) -> None:
 @click.option("--K-ref", "K_ref", default=None, help="Reference intrinsics (default: --K if same size).")
 @click.option("--bbox", default=None, help="Query box x0,y0,x1,y1 in pixels (skips detection).")
 @click.option("--ref-bbox", default=None, help="Reference box x0,y0,x1,y1 (default: whole image).")
-@click.option("--ref-rotation", default=None, help="JSON file with R_r (3x3), to report R_q.")
+@click.option(
+    "--ref-rotation", multiple=True, help="JSON file with R_r (3x3), to report R_q; once per reference."
+)
+@click.option("--ref", "extra_refs", multiple=True, type=click.Path(path_type=Path, dir_okay=False),
+              help="A further reference image (repeatable; needs --ref-rotation for REF and each --ref).")  # fmt: skip
 @click.option("--ref-depth", type=float, default=None, help="Reference object depth (metres).")
 @estimation_options
 @click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Write the result JSON here instead of stdout.")  # fmt: skip
 @click.option("--overlay", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Also write a PNG overlay with the box and axes.")  # fmt: skip
-def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, ref_depth,
+def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, extra_refs, ref_depth,
              weights, detector, rotation, device, output, overlay) -> None:  # fmt: skip
-    """Estimate the pose of the object in QUERY relative to REF."""
+    """Estimate the pose of the object in QUERY relative to REF (and further --ref views)."""
+    from dvmcli.api import Reference
+    from dvmcli.io.pairs import parse_rotation
     from dvmcli.io.results import atomic_write_text, pretty, validate_result
 
     est = _estimator(weights, detector, rotation, device)
-    res = est(ref, query, prompt=prompt, K=K, K_ref=K_ref, bbox=bbox, ref_bbox=ref_bbox,
-              ref_rotation=ref_rotation, ref_depth=ref_depth, id=Path(query).stem)  # fmt: skip
+    if extra_refs:
+        if len(ref_rotation) != 1 + len(extra_refs):
+            raise click.UsageError(
+                f"{1 + len(extra_refs)} references need as many --ref-rotation files, got {len(ref_rotation)}"
+            )
+        refs = [Reference(ref, parse_rotation(ref_rotation[0]), ref_bbox, K_ref, ref_depth)]
+        refs += [
+            Reference(p, parse_rotation(r), None, K_ref)
+            for p, r in zip(extra_refs, ref_rotation[1:], strict=True)
+        ]
+        res = est.estimate_multi(refs, query, prompt=prompt, K=K, bbox=bbox, id=Path(query).stem)
+    else:
+        if len(ref_rotation) > 1:
+            raise click.UsageError("several --ref-rotation files need as many references (--ref)")
+        res = est(ref, query, prompt=prompt, K=K, K_ref=K_ref, bbox=bbox, ref_bbox=ref_bbox,
+                  ref_rotation=ref_rotation[0] if ref_rotation else None, ref_depth=ref_depth,
+                  id=Path(query).stem)  # fmt: skip
     d = res.to_dict()
     validate_result(d)
     text = pretty(d)

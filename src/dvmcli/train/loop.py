@@ -210,7 +210,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             dt = time.perf_counter() - t_log
             rec = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
                    "lr": _lr(cfg, step - 1), "pairs_per_s": n_pairs / max(dt, 1e-9),
-                   "wall_s": time.perf_counter() - t_start, "max_angle_deg": sampler.max_angle_deg}  # fmt: skip
+                   "wall_s": time.perf_counter() - t_start,
+                   "max_angle_deg": sampler.max_angle_deg}  # fmt: skip
             acc, t_log, n_pairs = {}, time.perf_counter(), 0
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 rec["val"] = evaluate_sampler(model, val, cfg.val_pairs)
