@@ -189,8 +189,21 @@ def test_several_references(tmp_path):
     g = gt("duck")
     (tmp_path / "R.json").write_text(json.dumps({"R": g["ref_rotation"]}))
     box = ",".join(map(str, g["bbox"]))
-    r = run("estimate", DUCK / "ref.png", DUCK / "query.png", "--ref", DUCK / "ref.png", "--ref-rotation",
-            tmp_path / "R.json", "--ref-rotation", tmp_path / "R.json", "--bbox", box, "--K", DUCK / "K.json")  # fmt: skip
+    r = run(
+        "estimate",
+        DUCK / "ref.png",
+        DUCK / "query.png",
+        "--ref",
+        DUCK / "ref.png",
+        "--ref-rotation",
+        tmp_path / "R.json",
+        "--ref-rotation",
+        tmp_path / "R.json",
+        "--bbox",
+        box,
+        "--K",
+        DUCK / "K.json",
+    )
     assert r.exit_code == 0, r.stderr
     d = json.loads(r.stdout)
     validate_result(d)

@@ -110,8 +110,13 @@ def cli(ctx: click.Context, debug: bool) -> None:
 @click.option(
     "--ref-rotation", multiple=True, help="JSON file with R_r (3x3), to report R_q; once per reference."
 )
-@click.option("--ref", "extra_refs", multiple=True, type=click.Path(path_type=Path, dir_okay=False),
-              help="A further reference image (repeatable; needs --ref-rotation for REF and each --ref).")  # fmt: skip
+@click.option(
+    "--ref",
+    "extra_refs",
+    multiple=True,
+    type=click.Path(path_type=Path, dir_okay=False),
+    help="A further reference image (repeatable; give --ref-rotation for REF and each --ref).",
+)
 @click.option("--ref-depth", type=float, default=None, help="Reference object depth (metres).")
 @estimation_options
 @click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), default=None,
