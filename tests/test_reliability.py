@@ -79,3 +79,10 @@ def test_extreme_images_give_finite_results(tmp_path):
         d = json.loads(r.stdout)
         assert d["confidence"] == 0.0 and d["warnings"]
         assert np.all(np.isfinite(d["rotation"]["matrix"]))
+
+
+def test_same_inputs_give_byte_identical_json(tmp_path):
+    args = ["estimate", str(EXAMPLES / "duck" / "ref.png"), str(EXAMPLES / "duck" / "query.png"),
+            "--bbox", "116,49,247,171", "--no-timings"]  # fmt: skip
+    outs = [CliRunner().invoke(cli, args).stdout for _ in range(2)]
+    assert outs[0] == outs[1] and '"total": 0.0' in outs[0]

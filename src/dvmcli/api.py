@@ -249,7 +249,11 @@ class Estimator:
             id=str(id), ref=ref_name, query=q_name, delta_R=dR,
             query_rotation=None if R_r is None else dR @ R_r,
             translation=trans, bbox=box, ref_bbox=rbox, confidence=confidence,
-            timings_ms={"detect": detect_ms, "rotation": rotation_ms, "total": total_ms},
+            timings_ms=(
+                {"detect": detect_ms, "rotation": rotation_ms, "total": total_ms}
+                if self.config.record_timings
+                else {"detect": 0.0, "rotation": 0.0, "total": 0.0}
+            ),
             model=model, K=Kq, K_ref=Kr, ref_rotation=R_r, warnings=tuple(warnings),
         )  # fmt: skip
 

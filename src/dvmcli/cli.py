@@ -50,16 +50,23 @@ def estimation_options(f):
             "--rotation", "rotation", default="matching", show_default=True, help="Rotation backend."
         ),
         click.option("--device", default="cpu", show_default=True, type=click.Choice(["cpu", "cuda"])),
+        click.option(
+            "--no-timings",
+            is_flag=True,
+            help="Report timings as 0, so the same inputs give byte-identical JSON.",
+        ),
     ]
     for o in reversed(opts):
         f = o(f)
     return f
 
 
-def _estimator(weights, detector, rotation, device):
+def _estimator(weights, detector, rotation, device, no_timings=False):
     from dvmcli.api import Estimator
 
-    return Estimator.from_pretrained(weights=weights, rotation=rotation, detector=detector, device=device)
+    return Estimator.from_pretrained(
+        weights=weights, rotation=rotation, detector=detector, device=device, record_timings=not no_timings
+    )
 
 
 class DvmGroup(click.Group):
@@ -124,13 +131,13 @@ def cli(ctx: click.Context, debug: bool) -> None:
 @click.option("--overlay", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Also write a PNG overlay with the box and axes.")  # fmt: skip
 def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, extra_refs, ref_depth,
-             weights, detector, rotation, device, output, overlay) -> None:  # fmt: skip
+             weights, detector, rotation, device, no_timings, output, overlay) -> None:  # fmt: skip
     """Estimate the pose of the object in QUERY relative to REF (and further --ref views)."""
     from dvmcli.api import Reference
     from dvmcli.io.pairs import parse_rotation
     from dvmcli.io.results import atomic_write_text, pretty, validate_result
 
-    est = _estimator(weights, detector, rotation, device)
+    est = _estimator(weights, detector, rotation, device, no_timings)
     if extra_refs:
         if len(ref_rotation) != 1 + len(extra_refs):
             raise click.UsageError(
@@ -230,7 +237,7 @@ def _done_ids(out: Path) -> set[str]:
 @click.option("--ref-depth", type=float, default=None, help="Folder mode: reference depth.")
 @estimation_options
 def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref_bbox,
-          ref_rotation, ref_depth, weights, detector, rotation, device) -> None:  # fmt: skip
+          ref_rotation, ref_depth, weights, detector, rotation, device, no_timings) -> None:  # fmt: skip
     """Estimate many pairs: a pairs file (--pairs) or REF and a folder of queries."""
     from dvmcli.io.intrinsics import parse_K
     from dvmcli.io.pairs import parse_box, parse_rotation
@@ -254,7 +261,7 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
             "ref_depth": ref_depth,
         }
         items = list(_folder_items(ref, query_dir, common))
-    est = _estimator(weights, detector, rotation, device)
+    est = _estimator(weights, detector, rotation, device, no_timings)
     done = _done_ids(output) if resume else set()
     if not resume and output.exists():
         output.unlink()
@@ -356,7 +363,7 @@ def viz(result: Path, output: Path | None) -> None:
 @click.option("--name", default=None, help="Label of the method in the report.")
 @estimation_options
 def eval_cmd(pairs, gt, bop, multiview, results, output, plot, save_results, num_pairs, seed, symmetric,
-             no_boxes, limit, name, weights, detector, rotation, device) -> None:  # fmt: skip
+             no_boxes, limit, name, weights, detector, rotation, device, no_timings) -> None:  # fmt: skip
     """Score the estimator (or given results) against ground truth, beside the identity baseline."""
     from dvmcli.eval.datasets import bop_pairs, load_gt, multiview_pairs
     from dvmcli.eval.metrics import score
@@ -390,7 +397,7 @@ def eval_cmd(pairs, gt, bop, multiview, results, output, plot, save_results, num
         res = load_results(results)
         label = name or "results"
     else:
-        est = _estimator(weights, detector, rotation, device)
+        est = _estimator(weights, detector, rotation, device, no_timings)
         label = name or est.rotation.name
         with _progress() as progress:
             task = progress.add_task(f"eval {label}", total=len(rows))

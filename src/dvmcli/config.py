@@ -17,6 +17,7 @@ class EstimatorConfig:
     default_detector: str = "full-image"  # detector used when no box and no --detector is given
     crop_scale: float = 1.15  # square crop side / longer box side (the paper code's factor)
     device: str = "cpu"  # torch device for learned backends: "cpu" or "cuda"
+    record_timings: bool = True  # False: timings are 0, so identical inputs give byte-identical JSON
 
     def __post_init__(self) -> None:
         if not self.crop_scale > 0:
