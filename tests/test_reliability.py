@@ -86,3 +86,23 @@ def test_same_inputs_give_byte_identical_json(tmp_path):
             "--bbox", "116,49,247,171", "--no-timings"]  # fmt: skip
     outs = [CliRunner().invoke(cli, args).stdout for _ in range(2)]
     assert outs[0] == outs[1] and '"total": 0.0' in outs[0]
+
+
+def test_nan_weights_give_identity_with_warning(tmp_path):
+    from dataclasses import replace
+
+    import torch
+
+    from dvmcli.api import Estimator
+    from dvmcli.rotation.checkpoint import save_model
+    from dvmcli.rotation.network import CONFIGS, DVMNet
+
+    model = DVMNet(replace(CONFIGS["lite"], enc_depth=1, cross_depth=1, dec_depth=1))
+    with torch.no_grad():
+        model.encoder_embed.weight.fill_(float("nan"))
+    save_model(model, tmp_path / "nan.safetensors")
+    est = Estimator.from_pretrained(weights=str(tmp_path / "nan.safetensors"), rotation="dvmnet")
+    res = est(EXAMPLES / "duck" / "ref.png", EXAMPLES / "duck" / "query.png")
+    d = res.to_dict()
+    assert d["confidence"] == 0.0 and any("not finite" in w for w in d["warnings"])
+    np.testing.assert_array_equal(d["rotation"]["matrix"], np.eye(3))

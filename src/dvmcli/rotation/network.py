@@ -408,11 +408,15 @@ class DVMNet(nn.Module):
         xc = xyz - xyz.mean(-1, keepdim=True)
         cc = corr - corr.mean(-1, keepdim=True)
         H = (xc * w[:, None]) @ cc.transpose(1, 2)  # (B, 3, 3)
-        U, S, Vh = torch.linalg.svd(H)
+        # Non-finite H (broken weights or inputs) would make the SVD raise; solve a
+        # zero matrix instead and report NaN, which callers turn into a warning.
+        finite = torch.isfinite(H).all(dim=(-1, -2))[:, None, None]
+        U, S, Vh = torch.linalg.svd(torch.where(finite, H, torch.zeros_like(H)))
         V = Vh.transpose(1, 2)
         R = V @ U.transpose(1, 2)
         flip = torch.det(R) < 0
         R = torch.where(flip[:, None, None], V @ self.svd_head.reflect.to(V.dtype) @ U.transpose(1, 2), R)
+        R = torch.where(finite, R, torch.full_like(R, float("nan")))
         t = corr.mean(-1) - (R @ xyz.mean(-1, keepdim=True).expand(R.shape[0], 3, 1))[..., 0]
         ent = -(P * torch.log(P.clamp_min(1e-30))).sum(-1)  # (B, Ls)
         return {"rotation": R, "translation": t, "voxel_weight": w, "src_corr": corr, "H": H,
