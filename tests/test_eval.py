@@ -181,3 +181,12 @@ def test_eval_bop_cli(tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["method"]["n"] == 3
     r = CliRunner().invoke(cli, ["eval", "-o", str(tmp_path / "r.json")])
     assert r.exit_code == 2
+
+
+def test_errors_by_true_angle():
+    gts = [{"id": str(i), "R_delta": rz(a).tolist()} for i, a in enumerate((10, 20, 100))]
+    res = [{"id": str(i), "rotation": {"matrix": np.eye(3).tolist()}, "translation": {"direction": [0, 0, 1]},
+            "bbox": {"source": "given"}} for i in range(3)]  # fmt: skip
+    b = score(res, gts)["by_true_angle"]
+    assert b["0-30"]["n"] == 2 and b["0-30"]["mean_deg"] == pytest.approx(15)
+    assert b["90-120"]["identity_mean_deg"] == pytest.approx(100)

@@ -55,6 +55,23 @@ def summarise(errors) -> dict:
     }
 
 
+ANGLE_BINS = (0, 30, 60, 90, 120, 180.001)  # degrees of the true relative rotation
+
+
+def _by_angle(paired: list[tuple[float, float]]) -> dict:
+    """Method error per bin of the true rotation angle (the identity's error is the angle)."""
+    out = {}
+    for lo, hi in zip(ANGLE_BINS[:-1], ANGLE_BINS[1:], strict=True):
+        sel = [(a, e) for a, e in paired if lo <= a < hi]
+        if sel:
+            out[f"{lo:g}-{min(hi, 180):g}"] = {
+                "n": len(sel),
+                "mean_deg": float(np.mean([e for _, e in sel])),
+                "identity_mean_deg": float(np.mean([a for a, _ in sel])),
+            }
+    return out
+
+
 def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> dict:
     """Score result records against ground-truth records (matched by ``id``).
 
@@ -68,6 +85,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
         raise ValueError(f"unknown symmetric mode {symmetric!r}; valid: aware, exclude, ignore")
     by_id = {str(r["id"]): r for r in results}
     method, identity, tdir, ious, timings = [], [], [], [], []
+    paired: list[tuple[float, float]] = []  # (true angle, method error) per scored pair
     per_obj: dict[str, list[float]] = {}
     failures: list[dict] = []
     excluded = 0
@@ -92,6 +110,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
             continue
         e = err(r["rotation"]["matrix"])
         method.append(e)
+        paired.append((rotation_error_deg(R_gt, np.eye(3)), e))
         per_obj.setdefault(str(g.get("object", "all")), []).append(e)
         if g.get("t_query") is not None:
             tdir.append(direction_error_deg(r["translation"]["direction"], g["t_query"]))
@@ -116,6 +135,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
             else None
         ),
         "per_object": {k: summarise(v) for k, v in sorted(per_obj.items())},
+        "by_true_angle": _by_angle(paired),
         "errors_deg": method,
         "identity_errors_deg": identity,
     }
