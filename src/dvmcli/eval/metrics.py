@@ -72,6 +72,25 @@ def _by_angle(paired: list[tuple[float, float]]) -> dict:
     return out
 
 
+def _confidence_report(confs: list[float], errors: list[float]) -> dict | None:
+    """Does confidence predict error? Spearman correlation (negative is good) and
+    the error of the most confident half against the least confident half."""
+    if len(errors) < 4 or len(set(confs)) < 2:
+        return None
+    from scipy.stats import spearmanr
+
+    c, e = np.asarray(confs), np.asarray(errors)
+    order = np.argsort(-c, kind="stable")
+    half = len(e) // 2
+    rho = spearmanr(c, e)
+    return {
+        "spearman_conf_vs_error": float(rho.statistic),
+        "p_value": float(rho.pvalue),
+        "most_confident_half": summarise(e[order[:half]]),
+        "least_confident_half": summarise(e[order[half:]]),
+    }
+
+
 def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> dict:
     """Score result records against ground-truth records (matched by ``id``).
 
@@ -86,6 +105,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
     by_id = {str(r["id"]): r for r in results}
     method, identity, tdir, ious, timings = [], [], [], [], []
     paired: list[tuple[float, float]] = []  # (true angle, method error) per scored pair
+    confs: list[float] = []
     per_obj: dict[str, list[float]] = {}
     failures: list[dict] = []
     excluded = 0
@@ -111,6 +131,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
         e = err(r["rotation"]["matrix"])
         method.append(e)
         paired.append((rotation_error_deg(R_gt, np.eye(3)), e))
+        confs.append(float(r.get("confidence", 0.0)))
         per_obj.setdefault(str(g.get("object", "all")), []).append(e)
         if g.get("t_query") is not None:
             tdir.append(direction_error_deg(r["translation"]["direction"], g["t_query"]))
@@ -136,6 +157,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
         ),
         "per_object": {k: summarise(v) for k, v in sorted(per_obj.items())},
         "by_true_angle": _by_angle(paired),
+        "confidence": _confidence_report(confs, method),
         "errors_deg": method,
         "identity_errors_deg": identity,
     }
