@@ -195,8 +195,16 @@ def test_errors_by_true_angle():
 def test_confidence_report_ranks_errors():
     angles = [5, 10, 40, 80, 120, 160]
     gts = [{"id": str(i), "R_delta": rz(a).tolist()} for i, a in enumerate(angles)]
-    res = [{"id": str(i), "rotation": {"matrix": np.eye(3).tolist()}, "translation": {"direction": [0, 0, 1]},
-            "bbox": {"source": "given"}, "confidence": 1 - a / 180} for i, a in enumerate(angles)]  # fmt: skip
+    res = [
+        {
+            "id": str(i),
+            "rotation": {"matrix": np.eye(3).tolist()},
+            "translation": {"direction": [0, 0, 1]},
+            "bbox": {"source": "given"},
+            "confidence": 1 - a / 180,
+        }
+        for i, a in enumerate(angles)
+    ]
     c = score(res, gts)["confidence"]
     assert c["spearman_conf_vs_error"] == pytest.approx(-1)
     assert c["most_confident_half"]["mean_deg"] < c["least_confident_half"]["mean_deg"]
