@@ -83,6 +83,10 @@ def test_synthesise_is_deterministic_and_complete(tmp_path):
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
     scene = json.loads((tmp_path / "a" / "scenes.jsonl").read_text())
     assert scene["targets"] and all(t["prompt"] for t in scene["targets"])
+    labels = np.asarray(Image.open(tmp_path / "a" / scene["masks"]))
+    for t in scene["targets"]:
+        ys, xs = np.nonzero(labels == t["mask_value"])
+        assert [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1] == t["bbox"]
 
 
 def test_two_workers_give_the_same_data(tmp_path):

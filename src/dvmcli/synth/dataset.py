@@ -64,6 +64,23 @@ def colour_name(rgb) -> str:
     return min(BASIC_COLOURS, key=lambda n: float(np.sum((np.asarray(BASIC_COLOURS[n]) - c) ** 2)))
 
 
+def shape_word(vertices: np.ndarray) -> str:
+    """'elongated', 'flat' or 'compact' from the spread of the mesh along its principal axes."""
+    v = np.asarray(vertices, dtype=np.float64)
+    s = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov((v - v.mean(0)).T)), 0))[::-1]  # descending
+    if s[0] > 2.2 * s[1]:
+        return "elongated"
+    if s[2] < 0.4 * s[1]:
+        return "flat"
+    return "compact"
+
+
+def prompt_for(name: str, colour: str | None, vertices: np.ndarray) -> str:
+    """A text prompt from colour and shape: 'red duck', 'blue flat object'."""
+    noun = name if not name.startswith("proc-") else f"{shape_word(vertices)} object"
+    return f"{colour} {noun}" if colour else noun
+
+
 def make_textures(folder: Path, n: int, seed: int, size: int = 128) -> list[Path]:
     """Procedural textures: stripes, checks, blobs and noise in random colours."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -251,6 +268,7 @@ class _Worker:
                 "object": asset.name, "view": v, "image": f"views/{asset.name}/{name}.png",
                 "mask": f"views/{asset.name}/{name}_mask.png", "R": R.tolist(), "t": t.tolist(),
                 "K": K.tolist(), "bbox": box, "colour": look.get("colour"),
+                "prompt": prompt_for(asset.name, look.get("colour"), asset.vertices),
             })  # fmt: skip
         return rows
 
@@ -266,19 +284,20 @@ class _Worker:
             look = self.appearance(rng, a)
             t = place(rng, K, size, frac=(0.15, 0.3), offset=0.35)
             obs.append({"mesh": a.obj_path, "R": random_rotation(rng), "t": t, **look})
-            colour = look.get("colour")
-            noun = a.name if not a.name.startswith("proc-") else "object"
-            meta.append({"object": a.name, "prompt": f"{colour} {noun}" if colour else noun})
+            meta.append({"object": a.name, "prompt": prompt_for(a.name, look.get("colour"), a.vertices)})
         rgb, labels = self.r.render(obs, K, size, size, random_light(rng))
         img = _composite(rgb, labels, make_backgrounds(1, size, rng)[0])
         path = self.out / "scenes" / f"{task:04d}.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(img).save(path)
+        # Instance masks: pixel value i + 1 for target i, 0 for background.
+        Image.fromarray((labels + 1).astype(np.uint8)).save(path.with_name(f"{task:04d}_labels.png"))
         targets = []
         for i, m in enumerate(meta):
             box = _box(labels == i)
             if box is not None:
-                targets.append({**m, "bbox": box, "R": obs[i]["R"].tolist(), "t": obs[i]["t"].tolist()})
+                targets.append({**m, "bbox": box, "mask_value": i + 1, "R": obs[i]["R"].tolist(),
+                                "t": obs[i]["t"].tolist()})  # fmt: skip
         return {
             "id": f"scene-{task:04d}",
             "image": f"scenes/{task:04d}.png",
@@ -331,8 +350,7 @@ def make_pairs(rows: list[dict], cfg: SynthConfig) -> tuple[list[dict], list[dic
             a, b = views[int(i)], views[int(j)]
             pid = f"{obj}-{k:02d}"
             R_r, R_q = np.asarray(a["R"]), np.asarray(b["R"])
-            noun = obj if not obj.startswith("proc-") else "object"
-            prompt = f"{a['colour']} {noun}" if a.get("colour") else noun
+            prompt = a.get("prompt") or obj
             pairs.append({
                 "id": pid, "ref": a["image"], "query": b["image"], "prompt": prompt,
                 "K": b["K"], "K_ref": a["K"], "bbox": b["bbox"], "ref_bbox": a["bbox"],
