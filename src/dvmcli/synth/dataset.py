@@ -301,6 +301,7 @@ class _Worker:
         return {
             "id": f"scene-{task:04d}",
             "image": f"scenes/{task:04d}.png",
+            "masks": f"scenes/{task:04d}_labels.png",
             "K": K.tolist(),
             "targets": targets,
         }
