@@ -542,6 +542,90 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
     _console().print(f"trained to step {summary['steps']}; weights in {summary['out']}/model.safetensors")
 
 
+# ------------------------------------------------------------------- bench
+@cli.command()
+@click.option(
+    "--runs", type=click.IntRange(1), default=20, show_default=True, help="Timed runs (after 3 warm-ups)."
+)
+@click.option(
+    "--threads", type=click.IntRange(0), default=0, show_default=True, help="torch threads; 0: default."
+)
+@click.option(
+    "--config", "model_config", default=None, help="Time a randomly initialised DVMNet config instead."
+)
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@estimation_options
+def bench(runs, threads, model_config, as_json, weights, detector, rotation, device, no_timings) -> None:
+    """Time one pair: the rotation backend alone and the whole estimate (bundled duck example)."""
+    import statistics
+    import time
+
+    import numpy as np
+    import torch
+
+    from dvmcli.crop import crop_square
+    from dvmcli.io.images import load_image
+
+    if threads:
+        torch.set_num_threads(threads)
+    example = Path(__file__).resolve().parents[2] / "examples" / "duck"
+    if not example.is_dir():
+        raise InputError(f"bundled example not found: {example}")
+    ref, query = load_image(example / "ref.png"), load_image(example / "query.png")
+    if model_config is not None:
+        from dvmcli.rotation.network import CONFIGS, DVMNet, normalise_images
+
+        if model_config not in CONFIGS:
+            raise InputError(f"unknown config {model_config!r}; valid names: {', '.join(sorted(CONFIGS))}")
+        net = DVMNet(CONFIGS[model_config]).eval().to(device)
+        S = net.cfg.img_size
+        crops = np.stack([crop_square(im, (0, 0, 320, 240), S)[0] for im in (ref, query)])
+        x = normalise_images(torch.from_numpy(crops)).to(device)
+
+        def step():
+            with torch.inference_mode():
+                net(x[:1], x[1:])
+
+        label = f"DVMNet {model_config} (random weights), network only"
+        full = None
+    else:
+        est = _estimator(weights, detector, rotation, device)
+        S = est.rotation.input_size
+        rc, rp = crop_square(ref, (114, 44, 237, 172), S)
+        qc, qp = crop_square(query, (116, 49, 247, 171), S)
+        K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+
+        def step():
+            est.rotation(rc, qc, rp.crop_K(K), qp.crop_K(K))
+
+        def full():
+            est(ref, query, K=K, bbox=(116, 49, 247, 171), ref_bbox=(114, 44, 237, 172))
+
+        label = f"{est.rotation.name} rotation backend"
+
+    def timed(fn) -> list[float]:
+        for _ in range(3):
+            fn()
+        out = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            fn()
+            out.append((time.perf_counter() - t0) * 1e3)
+        return out
+
+    rot = timed(step)
+    res = {"what": label, "threads": torch.get_num_threads(), "runs": runs,
+           "rotation_ms_median": statistics.median(rot), "rotation_ms_min": min(rot)}  # fmt: skip
+    if full is not None:
+        tot = timed(full)
+        res.update(total_ms_median=statistics.median(tot), total_ms_min=min(tot))
+    if as_json:
+        click.echo(json.dumps(res, indent=2))
+        return
+    for k, v in res.items():
+        click.echo(f"{k}: {v:.2f}" if isinstance(v, float) else f"{k}: {v}")
+
+
 # -------------------------------------------------------------------- info
 @cli.command()
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
