@@ -212,3 +212,13 @@ def test_several_references(tmp_path):
     np.testing.assert_allclose(Rq, dR @ np.array(g["ref_rotation"]), atol=1e-9)
     one_line_error(run("estimate", DUCK / "ref.png", DUCK / "query.png", "--ref", DUCK / "ref.png"),
                    contains="as many --ref-rotation")  # fmt: skip
+
+
+def test_bench_runs():
+    r = run("bench", "--runs", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["rotation_ms_median"] > 0 and d["total_ms_median"] > 0
+    r = run("bench", "--config", "lite", "--runs", "1", "--json")
+    assert r.exit_code == 0 and "lite" in json.loads(r.stdout)["what"]
+    one_line_error(run("bench", "--config", "nope"), contains="valid names")
