@@ -202,6 +202,10 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             if torch.isfinite(gn):
                 opt.step()
+        with torch.no_grad():
+            R_gt = b["R"].double()
+            logs["err_deg"] = float(geodesic_angle_deg(o["rotation"].detach().double().cpu(), R_gt).mean())
+            logs["identity_deg"] = float(geodesic_angle_deg(torch.eye(3, dtype=torch.float64), R_gt).mean())
         step += 1
         n_pairs += cfg.batch * world
         for k, v in {"loss": float(loss.detach()), **logs}.items():
