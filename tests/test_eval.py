@@ -121,42 +121,21 @@ def test_load_gt_validates(tmp_path):
         load_gt(tmp_path / "g.jsonl")
 
 
+def _eval_examples(*extra):
+    base = ["eval", "--pairs", str(EXAMPLES / "pairs.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl")]
+    return CliRunner().invoke(cli, base + [str(x) for x in extra])
+
+
 def test_eval_cli_on_examples(tmp_path):
-    r = CliRunner().invoke(
-        cli,
-        [
-            "eval",
-            "--pairs",
-            str(EXAMPLES / "pairs.jsonl"),
-            "--gt",
-            str(EXAMPLES / "gt.jsonl"),
-            "-o",
-            str(tmp_path / "r.json"),
-            "--plot",
-            str(tmp_path / "h.png"),
-            "--save-results",
-            str(tmp_path / "res.jsonl"),
-        ],
+    r = _eval_examples(
+        "-o", tmp_path / "r.json", "--plot", tmp_path / "h.png", "--save-results", tmp_path / "res.jsonl"
     )
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["method"]["n"] == 3 and rep["identity_baseline"]["mean_deg"] == pytest.approx(30, abs=0.1)
     assert (tmp_path / "h.png").stat().st_size > 1000
     # Scoring saved results gives the same numbers without rerunning.
-    r2 = CliRunner().invoke(
-        cli,
-        [
-            "eval",
-            "--pairs",
-            str(EXAMPLES / "pairs.jsonl"),
-            "--gt",
-            str(EXAMPLES / "gt.jsonl"),
-            "--results",
-            str(tmp_path / "res.jsonl"),
-            "-o",
-            str(tmp_path / "r2.json"),
-        ],
-    )
+    r2 = _eval_examples("--results", tmp_path / "res.jsonl", "-o", tmp_path / "r2.json")
     assert r2.exit_code == 0
     assert json.loads((tmp_path / "r2.json").read_text())["method"] == rep["method"]
 
