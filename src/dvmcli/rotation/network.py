@@ -467,6 +467,9 @@ def dvmnet_loss(
         B, _, S, _ = target_src.shape
         n = S // patch
         m = F.avg_pool2d(target_src[:, 3:4], patch).reshape(B, n * n).repeat(1, n)  # (B, L), depth-replicated
+        # Only voxels inside the unit sphere: their rotated positions stay inside the grid,
+        # where a soft assignment (a convex combination of voxel centres) can reach them.
+        m = m * (xyz.norm(dim=0) <= 1.0).to(m.dtype)
         want = R_gt.to(xyz.dtype) @ xyz  # (B, 3, L)
         err = (out["src_corr"] - want).square().sum(1)
         l_corr = (err * m).sum(-1).div(m.sum(-1).clamp_min(1e-6)).mean()
