@@ -242,4 +242,4 @@ def test_correspondence_loss_is_zero_for_perfect_matches():
     assert logs["corr"] == pytest.approx(0, abs=1e-10) and float(loss) == pytest.approx(0, abs=1e-10)
     out["src_corr"] = xyz  # identity matches against a 90-degree truth
     _, logs = dvmnet_loss(out, R, tgt, tgt, ae_weight=0.0, patch=8, corr_weight=1.0, xyz=xyz)
-    assert logs["corr"] > 0.5
+    assert logs["corr"] == pytest.approx(4 / 9)  # inner voxels (+-1/3)^3: 2 |x_xy|^2
