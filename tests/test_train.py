@@ -114,3 +114,18 @@ def test_ddp_two_processes_on_gloo(tmp_path, data):
     fresh = DVMNet(replace(CONFIGS["lite"], **SMALL)).state_dict()
     assert not torch.equal(fresh["encoder_embed.weight"], a["encoder_embed.weight"])
     assert (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_roll_crop_moves_pixels_as_the_camera_roll_does():
+    import numpy as np
+
+    from dvmcli.train.data import roll_crop
+
+    S = 64
+    img = np.zeros((S, S, 3), np.uint8)
+    img[10:14, 40:44] = 255  # a blob centred at (42, 12)
+    out, _, Rz = roll_crop(img, np.zeros((S, S), np.uint8), np.pi / 2)
+    ys, xs = np.nonzero(out[..., 0] > 128)
+    K = np.array([[50.0, 0, S / 2], [0, 50.0, S / 2], [0, 0, 1]])
+    u = K @ Rz @ np.linalg.solve(K, [42.0, 12.0, 1.0])
+    np.testing.assert_allclose([xs.mean() + 0.5, ys.mean() + 0.5], u[:2] / u[2], atol=0.5)

@@ -487,8 +487,9 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--corr-weight", type=float, default=None, help="Weight of the voxel-correspondence loss.")
 @click.option("--curriculum", nargs=2, type=(float, int), default=None, metavar="START_DEG STEPS",
               help="Grow the cap on pair rotation from START_DEG to 180 over STEPS.")  # fmt: skip
+@click.option("--roll-prob", type=float, default=None, help="Chance of rolling the query crop in-plane.")
 def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
-          time_limit_s, corr_weight, curriculum) -> None:  # fmt: skip
+          time_limit_s, corr_weight, curriculum, roll_prob) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
     import dataclasses
 
@@ -509,7 +510,7 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
     flags = {"data": tuple(map(str, data)) or None, "val_data": tuple(map(str, val_data)) or None,
              "out": str(out) if out else None, "model": model, "init": init, "steps": steps, "batch": batch,
              "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
-             "corr_weight": corr_weight}  # fmt: skip
+             "corr_weight": corr_weight, "roll_prob": roll_prob}  # fmt: skip
     if curriculum is not None:
         flags["curriculum_start_deg"], flags["curriculum_steps"] = curriculum
     fields.update({k: v for k, v in flags.items() if v is not None})

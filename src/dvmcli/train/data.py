@@ -28,6 +28,27 @@ def crop_frame_rotation(K_crop: np.ndarray, size: int) -> np.ndarray:
     return crop_camera_rotation(torch.as_tensor(K_crop, dtype=torch.float64), c).numpy()
 
 
+def roll_crop(img: np.ndarray, mask: np.ndarray, theta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotate a square crop and its mask by ``theta`` (radians) about the centre.
+
+    A pixel offset ``d`` from the centre moves to ``A d`` with ``A = [[c, -s], [s, c]]``
+    (x right, y down), which is what rolling the camera by ``Rz(theta)`` does.
+    Returns the crop, the mask and ``Rz(theta)`` ``(3, 3)``.
+    """
+    import cv2
+
+    S = img.shape[0]
+    c, s = np.cos(theta), np.sin(theta)
+    A = np.array([[c, -s], [s, c]])
+    ctr = np.array([S / 2, S / 2])
+    M = np.hstack([A, (ctr - A @ ctr)[:, None]])
+    M[:, 2] += 0.5 * M[:, :2].sum(axis=1) - 0.5  # corner-origin -> OpenCV pixel centres
+    out = cv2.warpAffine(img, M, (S, S), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+    m = cv2.warpAffine(mask, M, (S, S), flags=cv2.INTER_LINEAR, borderValue=0)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return out, m, Rz
+
+
 @dataclass
 class ViewSet:
     """All views of one or more synth folders, decoded into memory."""
@@ -77,6 +98,7 @@ class PairSampler:
         self.jitter = jitter  # box centre/size jitter, fraction of the box side
         self.colour = colour  # brightness/contrast jitter amplitude
         self.max_angle_deg = 180.0  # curriculum cap on the pairs' relative rotation
+        self.roll_prob = 0.0  # chance of rolling the query crop in-plane by a random angle
         # Relative rotation angles within each object's views, for the curriculum.
         self._angles = []
         for g in views.groups:
@@ -113,6 +135,12 @@ class PairSampler:
             a, b = g[ia], g[ib]
             ia, ma, Ra = self._crop(int(a), jitter)
             ib, mb, Rb = self._crop(int(b), jitter)
+            if jitter and self.roll_prob > 0 and self.rng.uniform() < self.roll_prob:
+                # Rolling the query image about its centre is rolling its virtual camera:
+                # R_q -> Rz(theta) R_q. Identity matching is then wrong, so features must
+                # describe content, not position.
+                ib, mb, Rz = roll_crop(ib, mb, float(self.rng.uniform(-np.pi, np.pi)))
+                Rb = Rz @ Rb
             dR = self.v.R[b] @ self.v.R[a].T
             refs.append(ia)
             qs.append(ib)

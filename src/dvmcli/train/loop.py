@@ -41,6 +41,7 @@ class TrainConfig:
     corr_weight: float = 0.0  # weight of the voxel-correspondence loss (not in the paper; 0: off)
     curriculum_start_deg: float = 180.0  # cap on pair rotation at step 0 (180: no curriculum)
     curriculum_steps: int = 0  # steps over which the cap grows linearly to 180 degrees
+    roll_prob: float = 0.0  # chance of an in-plane roll of the query crop (augmentation)
     grad_clip: float = 1.0
     seed: int = 0
     threads: int = 0  # torch threads per process; 0: leave torch's default
@@ -158,6 +159,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     views = ViewSet.load([Path(d) for d in cfg.data])
     sampler = PairSampler(views, mcfg.img_size, seed=cfg.seed + 1000 * rank)
+    sampler.roll_prob = cfg.roll_prob
     val = None
     if cfg.val_data and rank == 0:
         val = PairSampler(ViewSet.load([Path(d) for d in cfg.val_data]), mcfg.img_size, seed=7)
