@@ -182,7 +182,9 @@ def test_bad_configs():
 def test_save_and_load_round_trip(tmp_path):
     model = _tiny()
     save_model(model, tmp_path / "m.safetensors")
-    loaded = load_model(tmp_path / "m.safetensors")
+    import dvmcli.rotation
+
+    loaded = dvmcli.rotation.load_model(tmp_path / "m.safetensors")
     assert loaded.cfg == TINY and len(loaded.sha256) == 64
     ref, q = _inputs()
     with torch.inference_mode():

@@ -16,7 +16,7 @@ import numpy as np
 
 from dvmcli.registry import Registry
 
-__all__ = ["ROTATIONS", "RotationBackend", "RotationEstimate", "get_rotation_backend"]
+__all__ = ["ROTATIONS", "RotationBackend", "RotationEstimate", "get_rotation_backend", "load_model"]
 
 
 @dataclass(frozen=True)
@@ -52,3 +52,15 @@ def get_rotation_backend(name: str, **kwargs) -> RotationBackend:
 
 def _register_builtin() -> None:
     from dvmcli.rotation import dvmnet, matching  # noqa: F401
+
+
+def load_model(path_or_name, config=None, device: str = "cpu"):
+    """A DVMNet from a weights path or bundled name (see :func:`dvmcli.rotation.checkpoint.load_model`).
+
+    The model takes ``(ref, query)`` as ``(B, 3, H, W)`` ImageNet-normalised tensors
+    and returns ``out["rotation"]`` ``(B, 3, 3)`` (reference camera -> query camera),
+    with ``out["voxel_weight"]`` ``(B, L)`` and the reconstructed masks.
+    """
+    from dvmcli.rotation.checkpoint import load_model as _load
+
+    return _load(path_or_name, config=config, device=device)
