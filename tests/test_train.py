@@ -47,6 +47,7 @@ def test_train_saves_and_resumes(tmp_path, data):
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [2, 4] and "val" in log[-1] and "corr" in log[-1]
     assert (run / "loss.png").stat().st_size > 1000
+    assert "held-out pairs at step 4" in (run / "model_card.md").read_text()
     m = load_model(run / "model.safetensors")
     assert m.cfg.img_size == 64
     s2 = train(TrainConfig(**{**cfg.__dict__, "steps": 6}))

@@ -119,6 +119,31 @@ def _plot(log: list[dict], path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int) -> str:
+    """A short model card: data, recipe, steps, wall time, the latest held-out numbers."""
+    last_val = next((r for r in reversed(log) if "val" in r), None)
+    wall = log[-1]["wall_s"] if log else 0.0
+    lines = [
+        f"# DVMNet `{cfg.model}` trained by `dvm train`",
+        "",
+        f"- data: {', '.join(cfg.data)} (held-out: {', '.join(cfg.val_data) or 'none'})",
+        f"- steps: {step} of {cfg.steps}, batch {cfg.batch} per process, lr {cfg.lr}, seed {cfg.seed}",
+        f"- losses: 6D rotation + {cfg.ae_weight} x L_ae"
+        + (f" + {cfg.corr_weight} x voxel correspondence" if cfg.corr_weight else "")
+        + (f"; query roll augmentation p={cfg.roll_prob}" if cfg.roll_prob else ""),
+        f"- started from: {cfg.init or 'random initialisation'}",
+        f"- wall time of this run: {wall / 60:.1f} min",
+        f"- model: {json.dumps(asdict(mcfg))}",
+    ]
+    if last_val:
+        v = last_val["val"]
+        lines.append(
+            f"- held-out pairs at step {last_val['step']} ({cfg.val_pairs} pairs, crop frames): mean "
+            f"{v['mean_deg']:.1f} deg, median {v['median_deg']:.1f} deg, Acc@30 {v['acc30']:.2f}"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _save_ckpt(path: Path, model, opt, step: int, sampler: PairSampler, log: list[dict]) -> None:
     state = {
         "model": model.state_dict(), "optim": opt.state_dict(), "step": torch.tensor(step),
@@ -235,6 +260,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps or over_time):
             _save_ckpt(ckpt, model, opt, step, sampler, log)
             _plot(log, out / "loss.png")
+            (out / "model_card.md").write_text(_model_card(cfg, mcfg, log, step))
             save_model(model.cpu() if device.type != "cpu" else model, out / "model.safetensors",
                        {"steps": str(step)})  # fmt: skip
             model.to(device)
