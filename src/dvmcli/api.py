@@ -205,10 +205,11 @@ class Estimator:
         # Detection: the query box, then the reference box.
         td = time.perf_counter()
         if bbox is not None:
-            box = self._detector("given")(q_img, box=parse_box(bbox, "bbox"))
+            detector = "given"
+            box = self._detector(detector)(q_img, box=parse_box(bbox, "bbox"))
         else:
-            name = self.config.detector or self.config.default_detector
-            box = self._detector(name)(q_img, prompt=prompt, reference=ref_img)
+            detector = self.config.detector or self.config.default_detector
+            box = self._detector(detector)(q_img, prompt=prompt, reference=ref_img)
         if ref_bbox is not None:
             rbox_xyxy = check_box_in_image(parse_box(ref_bbox, "ref_bbox"), rw, rh, "ref_bbox")
             rbox = Detection(rbox_xyxy, 1.0, None, "given")
@@ -241,9 +242,7 @@ class Estimator:
             "rotation": self.rotation.name,
             "weights": self.rotation.weights_name,
             "sha256": self.rotation.sha256,
-            "detector": box.source
-            if box.source != "detector"
-            else (self.config.detector or self.config.default_detector),
+            "detector": detector,
         }
         return PoseResult(
             id=str(id), ref=ref_name, query=q_name, delta_R=dR,

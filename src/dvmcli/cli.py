@@ -187,7 +187,7 @@ def _folder_items(ref: Path, qdir: Path, common: dict) -> Iterator[tuple[str, di
         yield str(p.relative_to(qdir).with_suffix("")), {"ref": ref, "query": p, **common}
 
 
-def _pairs_items(pairs: Path) -> Iterator[tuple[str, dict | InputError, str | None, str | None]]:
+def _pairs_items(pairs: Path) -> Iterator[tuple[str, dict | InputError]]:
     from dvmcli.io.pairs import read_pairs
 
     for lineno, spec, raw_id in read_pairs(pairs):
