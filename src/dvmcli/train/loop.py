@@ -77,8 +77,9 @@ def evaluate_sampler(model: DVMNet, sampler: PairSampler, n: int, batch: int = 6
     done = 0
     while done < n:
         b = sampler.batch(min(batch, n - done), jitter=False)
-        out = model(normalise_images(b["ref"]), normalise_images(b["query"]))
-        errs.append(geodesic_angle_deg(out["rotation"].double(), b["R"].double()))
+        dev = next(model.parameters()).device
+        out = model(normalise_images(b["ref"]).to(dev), normalise_images(b["query"]).to(dev))
+        errs.append(geodesic_angle_deg(out["rotation"].double().cpu(), b["R"].double()))
         done += b["R"].shape[0]
     sampler.rng.bit_generator.state = state
     model.train(was)
@@ -261,9 +262,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             _save_ckpt(ckpt, model, opt, step, sampler, log)
             _plot(log, out / "loss.png")
             (out / "model_card.md").write_text(_model_card(cfg, mcfg, log, step))
-            save_model(model.cpu() if device.type != "cpu" else model, out / "model.safetensors",
-                       {"steps": str(step)})  # fmt: skip
-            model.to(device)
+            save_model(model, out / "model.safetensors", {"steps": str(step)})  # copies to the CPU
         if over_time:
             break
     if ddp:
