@@ -165,6 +165,11 @@ def test_info():
         (["--rotation", "dvmnet", "--weights", "missing.safetensors"], "not found"),
         (["--ref-depth", "-1"], "positive"),
         (["--ref-rotation", "nope.json"], "not found"),
+        pytest.param(
+            ["--device", "cuda"],
+            "no CUDA device",
+            marks=pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has CUDA"),
+        ),
     ],
 )
 def test_bad_inputs_get_one_line_and_exit_2(extra, msg):

@@ -142,6 +142,8 @@ class Estimator:
         config = replace(config or EstimatorConfig(), **overrides)
         if weights is not None:
             config = replace(config, weights=weights)
+        if config.device.startswith("cuda") and not torch.cuda.is_available():
+            raise InputError(f"device {config.device!r}: no CUDA device is available here (use --device cpu)")
         backend = get_rotation_backend(config.rotation, weights=config.weights, device=config.device)
         est = cls(config, backend)
         for name in {config.default_detector, config.detector} - {None}:
