@@ -93,6 +93,14 @@ class DvmGroup(click.Group):
         except KeyboardInterrupt:
             click.echo("error: interrupted", err=True)
             sys.exit(130)
+        except Exception as exc:  # a bug, but still one line for the user
+            if debug:
+                raise
+            click.echo(
+                f"error: internal error ({type(exc).__name__}): {_one_line(exc)} (--debug shows where)",
+                err=True,
+            )
+            sys.exit(2)
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
@@ -293,7 +301,7 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
                     from dvmcli.viz import render_result, save_png
 
                     save_png(overlays / f"{_safe_name(pid)}.png", render_result(res))
-            except (DvmError, ValueError, OSError) as exc:
+            except Exception as exc:  # one bad item must not stop the batch
                 n_fail += 1
                 msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 append_jsonl(fh, {**base, "error": msg})

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from dvmcli.errors import DvmError
 from dvmcli.io.pairs import parse_pair
 
 __all__ = ["plot_histogram", "run_pairs"]
@@ -28,7 +27,7 @@ def run_pairs(
                 ref_bbox=spec.ref_bbox, ref_rotation=spec.ref_rotation, ref_depth=spec.ref_depth, id=spec.id,
             )  # fmt: skip
             out.append(res.to_dict())
-        except (DvmError, ValueError, OSError) as exc:
+        except Exception as exc:  # a failed pair is scored as a failure, not a crash
             out.append({"id": pid, "ref": row.get("ref"), "query": row.get("query"), "error": str(exc)})
         if progress:
             progress()
