@@ -106,3 +106,19 @@ def test_nan_weights_give_identity_with_warning(tmp_path):
     d = res.to_dict()
     assert d["confidence"] == 0.0 and any("not finite" in w for w in d["warnings"])
     np.testing.assert_array_equal(d["rotation"]["matrix"], np.eye(3))
+
+
+def test_unexpected_errors_are_one_line_and_do_not_stop_a_batch(tmp_path, monkeypatch):
+    from dvmcli.rotation.matching import FeatureMatching
+
+    def boom(self, *a, **k):
+        raise RuntimeError("simulated bug\nwith a second line")
+
+    monkeypatch.setattr(FeatureMatching, "__call__", boom)
+    ref, q = str(EXAMPLES / "duck" / "ref.png"), str(EXAMPLES / "duck" / "query.png")
+    r = CliRunner().invoke(cli, ["estimate", ref, q])
+    assert r.exit_code == 2 and r.stderr.count("\n") == 1 and "internal error (RuntimeError)" in r.stderr
+    pairs = _many_pairs(tmp_path, 2)
+    r = CliRunner().invoke(cli, ["batch", "--pairs", str(pairs), "-o", str(tmp_path / "o.jsonl")])
+    assert r.exit_code == 1
+    assert [x["error"] for x in load_results(tmp_path / "o.jsonl")] == ["simulated bug", "simulated bug"]
