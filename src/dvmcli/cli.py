@@ -496,8 +496,10 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--curriculum", nargs=2, type=(float, int), default=None, metavar="START_DEG STEPS",
               help="Grow the cap on pair rotation from START_DEG to 180 over STEPS.")  # fmt: skip
 @click.option("--roll-prob", type=float, default=None, help="Chance of rolling the query crop in-plane.")
+@click.option("--temperature-anneal", nargs=2, type=(float, int), default=None, metavar="START STEPS",
+              help="Anneal the assignment temperature from START to the model's over STEPS.")  # fmt: skip
 def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
-          time_limit_s, corr_weight, curriculum, roll_prob) -> None:  # fmt: skip
+          time_limit_s, corr_weight, curriculum, roll_prob, temperature_anneal) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
     import dataclasses
 
@@ -521,6 +523,8 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
              "corr_weight": corr_weight, "roll_prob": roll_prob}  # fmt: skip
     if curriculum is not None:
         flags["curriculum_start_deg"], flags["curriculum_steps"] = curriculum
+    if temperature_anneal is not None:
+        flags["temperature_start"], flags["temperature_steps"] = temperature_anneal
     fields.update({k: v for k, v in flags.items() if v is not None})
     for key in ("data", "val_data"):
         if key in fields:

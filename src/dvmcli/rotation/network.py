@@ -390,7 +390,9 @@ class DVMNet(nn.Module):
         """
         xyz = self.xyz.to(f_s.dtype)
         fs, ft = F.normalize(f_s, dim=1), F.normalize(f_t, dim=1)
-        P = torch.softmax(fs.transpose(1, 2) @ ft / self.cfg.temperature, dim=-1)  # (B, Ls, Lt)
+        # A training schedule may set `temperature_override`; inference uses the config's.
+        temp = getattr(self, "temperature_override", None) or self.cfg.temperature
+        P = torch.softmax(fs.transpose(1, 2) @ ft / temp, dim=-1)  # (B, Ls, Lt)
         Pt = P.transpose(1, 2)
         corr = xyz @ Pt  # (B, 3, Ls): expected query position of each reference voxel
         o = 0.5 * (o_s + o_t @ Pt)

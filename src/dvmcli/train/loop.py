@@ -42,6 +42,8 @@ class TrainConfig:
     curriculum_start_deg: float = 180.0  # cap on pair rotation at step 0 (180: no curriculum)
     curriculum_steps: int = 0  # steps over which the cap grows linearly to 180 degrees
     roll_prob: float = 0.0  # chance of an in-plane roll of the query crop (augmentation)
+    temperature_start: float = 0.0  # >0: anneal the soft-assignment temperature from this to the config's
+    temperature_steps: int = 0  # over these steps (geometric); a sharp start stalls learning from scratch
     grad_clip: float = 1.0
     seed: int = 0
     threads: int = 0  # torch threads per process; 0: leave torch's default
@@ -213,6 +215,11 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     while step < cfg.steps:
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
+        if cfg.temperature_start > 0 and cfg.temperature_steps > 0:
+            frac = min(1.0, step / cfg.temperature_steps)
+            model.temperature_override = (
+                cfg.temperature_start * (mcfg.temperature / cfg.temperature_start) ** frac
+            )
         if cfg.curriculum_steps > 0:
             frac = min(1.0, step / cfg.curriculum_steps)
             sampler.max_angle_deg = cfg.curriculum_start_deg + frac * (180.0 - cfg.curriculum_start_deg)
@@ -265,6 +272,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             save_model(model, out / "model.safetensors", {"steps": str(step)})  # copies to the CPU
         if over_time:
             break
+    model.temperature_override = None
     if ddp:
         import torch.distributed as dist
 
