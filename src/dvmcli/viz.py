@@ -77,8 +77,10 @@ def _object_axes(panel, K, R, box, thickness) -> None:
     x0, y0, x1, y1 = box
     center_px = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1), 1.0])
     ray = np.linalg.solve(K, center_px)  # z = 1
-    # Axes half as long as the box is wide, at unit depth (the drawing is scale-free).
-    length = 0.45 * max(x1 - x0, y1 - y0) / K[0, 0]
+    # Axes about half the box, at unit depth (the drawing is scale-free); capped so a
+    # whole-image box does not draw them off the panel.
+    side_px = min(0.45 * max(x1 - x0, y1 - y0), 0.3 * min(panel.shape[:2]))
+    length = side_px / K[0, 0]
     draw_axes(panel, K, R, ray, length, thickness)
 
 
