@@ -19,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 from dvmcli.synth.assets import named_meshes
-from dvmcli.synth.dataset import _box, _composite, _rx, _ry, make_backgrounds, random_rotation
+from dvmcli.synth.dataset import composite, make_backgrounds, mask_box, random_rotation, rot_x, rot_y
 from dvmcli.synth.render import Light, Renderer
 
 HERE = Path(__file__).resolve().parent
@@ -43,10 +43,10 @@ def main() -> None:
         light = Light(direction=(0.4, -0.8, -0.5), ambient=0.55, diffuse=0.6, specular=0.1)
         views = []
         for a in (az, az + np.deg2rad(daz)):
-            R = _rx(el) @ _ry(a) @ R0
+            R = rot_x(el) @ rot_y(a) @ R0
             look = {"texture": asset.texture} if asset.texture else {"rgba": (0.9, 0.3, 0.2, 1)}
             rgb, labels = r.render([{"mesh": asset.obj_path, "R": R, "t": t, **look}], K, W, H, light)
-            views.append((R, _composite(rgb, labels, bg), _box(labels == 0)))
+            views.append((R, composite(rgb, labels, bg), mask_box(labels == 0)))
         d = HERE / name
         d.mkdir(exist_ok=True)
         (R_r, ref, ref_box), (R_q, query, q_box) = views

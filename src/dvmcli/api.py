@@ -284,11 +284,13 @@ class Estimator:
             raise InputError(
                 "several references need each reference's rotation (--ref-rotation per reference)"
             )
+        q_img, q_name = _image(query, "query")  # read once, not once per reference
         parts = [
-            self(r.image, query, prompt=prompt, K=K, K_ref=r.K, bbox=bbox, ref_bbox=r.bbox,
+            self(r.image, q_img, prompt=prompt, K=K, K_ref=r.K, bbox=bbox, ref_bbox=r.bbox,
                  ref_rotation=r.rotation, ref_depth=r.depth, id=id)
             for r in refs
         ]  # fmt: skip
+        parts = [replace(p, query=q_name) for p in parts]
         if len(parts) == 1:
             return parts[0]
         Rq = torch.as_tensor(np.stack([p.query_rotation for p in parts]), dtype=torch.float64)

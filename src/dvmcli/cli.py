@@ -651,10 +651,10 @@ def info(as_json: bool) -> None:
     import torch
 
     from dvmcli.detect import DETECTORS
-    from dvmcli.rotation import ROTATIONS, _register_builtin
+    from dvmcli.rotation import ROTATIONS, register_builtin_backends
     from dvmcli.rotation.weights import bundled_weights, sha256_file
 
-    _register_builtin()
+    register_builtin_backends()
 
     data = {
         "dvmcli": __version__,

@@ -13,8 +13,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 
-__all__ = ["CropParams", "crop_square", "square_box"]
+from dvmcli.geometry import crop_camera_rotation
+
+__all__ = ["CropParams", "crop_frame_rotation", "crop_square", "square_box"]
 
 DEFAULT_SCALE = 1.15  # the paper code's box enlargement
 
@@ -136,3 +139,9 @@ def _crop_area(image: np.ndarray, p: CropParams, pad_value) -> np.ndarray:
         borderMode=cv2.BORDER_CONSTANT, borderValue=border,
     )  # fmt: skip
     return out
+
+
+def crop_frame_rotation(K_crop: np.ndarray, size: int) -> np.ndarray:
+    """``Rv`` ``(3,3)``: camera frame -> virtual frame of a ``size`` crop with intrinsics ``K_crop``."""
+    c = torch.tensor([size / 2, size / 2], dtype=torch.float64)
+    return crop_camera_rotation(torch.as_tensor(K_crop, dtype=torch.float64), c).numpy()

@@ -9,14 +9,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
+
+from dvmcli.geometry import geodesic_angle_deg
 
 __all__ = ["box_iou", "rotation_error_deg", "score", "summarise", "symmetric_rotation_error_deg"]
 
 
 def rotation_error_deg(R_pred, R_gt) -> float:
     """Geodesic angle between two rotations, degrees (stable for small angles)."""
-    d = np.linalg.norm(np.asarray(R_pred, float) - np.asarray(R_gt, float)) / (2 * math.sqrt(2))
-    return math.degrees(2 * math.asin(min(1.0, d)))
+    A = torch.as_tensor(np.asarray(R_pred, dtype=np.float64))
+    B = torch.as_tensor(np.asarray(R_gt, dtype=np.float64))
+    return float(geodesic_angle_deg(A, B))
 
 
 def symmetric_rotation_error_deg(dR_pred, R_ref, R_query, symmetries) -> float:

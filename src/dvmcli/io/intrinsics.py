@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from dvmcli.errors import InputError
-from dvmcli.io.paths import is_file
+from dvmcli.io.paths import readable_file
 
 __all__ = ["default_K", "parse_K", "validate_K"]
 
@@ -100,7 +100,7 @@ def parse_K(value: Any, base_dir: str | Path | None = None, what: str = "K") -> 
         path = Path(text)
         if base_dir is not None and not path.is_absolute():
             path = Path(base_dir) / path
-        if not is_file(path):
+        if not readable_file(path):
             raise InputError(f"{what}: file not found: {path} (or give inline 'fx,fy,cx,cy')")
         try:
             obj = json.loads(path.read_text(encoding="utf-8"))

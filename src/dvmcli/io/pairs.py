@@ -13,7 +13,7 @@ import numpy as np
 
 from dvmcli.errors import InputError
 from dvmcli.io.intrinsics import parse_K
-from dvmcli.io.paths import exists, is_dir, is_file
+from dvmcli.io.paths import is_file, readable_file
 
 __all__ = ["PairSpec", "parse_box", "parse_pair", "parse_rotation", "read_pairs"]
 
@@ -66,9 +66,8 @@ def parse_rotation(value: Any, base_dir: Path | None = None, what: str = "ref_ro
         path = Path(value)
         if base_dir is not None and not path.is_absolute():
             path = base_dir / path
-        if not is_file(path):
-            if not exists(path) or is_dir(path):
-                raise InputError(f"{what}: file not found: {path}")
+        if not readable_file(path):
+            raise InputError(f"{what}: file not found: {path}")
         try:
             obj = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

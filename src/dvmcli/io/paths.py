@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["exists", "is_dir", "is_file"]
+__all__ = ["exists", "is_dir", "is_file", "readable_file"]
 
 
 def _check(path: Path, what: str) -> bool:
@@ -24,3 +24,8 @@ def is_dir(path) -> bool:
 
 def exists(path) -> bool:
     return _check(path, "exists")
+
+
+def readable_file(path) -> bool:
+    """A file or a pipe (``<(...)`` in a shell): anything that exists and is not a folder."""
+    return exists(path) and not is_dir(path)

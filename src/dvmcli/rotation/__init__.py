@@ -46,11 +46,12 @@ def get_rotation_backend(name: str, **kwargs) -> RotationBackend:
     """Instantiate the rotation backend ``name`` (ValueError lists the valid names)."""
     # Importing here registers the built-in backends without import-time cost
     # for users of the registry alone.
-    _register_builtin()
+    register_builtin_backends()
     return ROTATIONS.create(name, **kwargs)
 
 
-def _register_builtin() -> None:
+def register_builtin_backends() -> None:
+    """Import the built-in backends so that they register themselves."""
     from dvmcli.rotation import dvmnet, matching  # noqa: F401
 
 

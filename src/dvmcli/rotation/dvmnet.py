@@ -7,10 +7,10 @@ import math
 import numpy as np
 import torch
 
+from dvmcli.crop import crop_frame_rotation
 from dvmcli.rotation import ROTATIONS, RotationEstimate
 from dvmcli.rotation.checkpoint import load_model
 from dvmcli.rotation.network import normalise_images
-from dvmcli.train.data import crop_frame_rotation
 
 __all__ = ["DEFAULT_WEIGHTS", "DVMNetRotation", "network_confidence"]
 

@@ -31,7 +31,10 @@ from PIL import Image
 from dvmcli.synth.assets import MeshAsset, named_meshes, object_split, procedural_meshes
 from dvmcli.synth.render import Light, Renderer
 
-__all__ = ["SynthConfig", "colour_name", "make_backgrounds", "make_textures", "synthesise"]
+__all__ = [
+    "SynthConfig", "colour_name", "composite", "make_backgrounds", "make_textures", "mask_box",
+    "rot_x", "rot_y", "rot_z", "synthesise",
+]  # fmt: skip
 
 BASIC_COLOURS = {  # name -> RGB in [0, 1]; a small table users say in prompts
     "red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.2), "blue": (0.1, 0.25, 0.85),
@@ -146,17 +149,17 @@ def make_backgrounds(n: int, size: int, rng: np.random.Generator) -> list[np.nda
     return out
 
 
-def _rx(a):
+def rot_x(a):
     c, s = math.cos(a), math.sin(a)
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
-def _ry(a):
+def rot_y(a):
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
-def _rz(a):
+def rot_z(a):
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
@@ -195,14 +198,14 @@ def place(rng: np.random.Generator, K: np.ndarray, size: int, frac=(0.3, 0.6), o
     return ray * depth
 
 
-def _box(mask: np.ndarray) -> list[float] | None:
+def mask_box(mask: np.ndarray) -> list[float] | None:
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         return None
     return [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
 
 
-def _composite(rgb: np.ndarray, labels: np.ndarray, bg: np.ndarray) -> np.ndarray:
+def composite(rgb: np.ndarray, labels: np.ndarray, bg: np.ndarray) -> np.ndarray:
     out = bg.copy()
     fg = labels >= 0
     out[fg] = rgb[fg]
@@ -242,7 +245,7 @@ class _Worker:
             az = rng.uniform(0, 2 * np.pi)
             el = np.deg2rad(rng.uniform(-cfg.max_elevation_deg, cfg.max_elevation_deg))
             roll = np.deg2rad(rng.normal(0, cfg.roll_deg))
-            R = _rz(roll) @ _rx(el) @ _ry(az) @ R0
+            R = rot_z(roll) @ rot_x(el) @ rot_y(az) @ R0
             K = random_K(rng, size)
             t = place(rng, K, size, frac=(0.45, 0.75), offset=0.1)
             obs = [{"mesh": asset.obj_path, "R": R, "t": t, **look}]
@@ -256,11 +259,11 @@ class _Worker:
                             **self.appearance(rng, d)})  # fmt: skip
             rgb, labels = self.r.render(obs, K, size, size, random_light(rng))
             mask = labels == 0
-            box = _box(mask)
+            box = mask_box(mask)
             if box is None or mask.sum() < 20:
                 continue
             bg = make_backgrounds(1, size, rng)[0]
-            img = _composite(rgb, labels, bg)
+            img = composite(rgb, labels, bg)
             name = f"{v:03d}"
             Image.fromarray(img).save(folder / f"{name}.png")
             Image.fromarray(mask.astype(np.uint8) * 255).save(folder / f"{name}_mask.png")
@@ -286,7 +289,7 @@ class _Worker:
             obs.append({"mesh": a.obj_path, "R": random_rotation(rng), "t": t, **look})
             meta.append({"object": a.name, "prompt": prompt_for(a.name, look.get("colour"), a.vertices)})
         rgb, labels = self.r.render(obs, K, size, size, random_light(rng))
-        img = _composite(rgb, labels, make_backgrounds(1, size, rng)[0])
+        img = composite(rgb, labels, make_backgrounds(1, size, rng)[0])
         path = self.out / "scenes" / f"{task:04d}.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(img).save(path)
@@ -294,7 +297,7 @@ class _Worker:
         Image.fromarray((labels + 1).astype(np.uint8)).save(path.with_name(f"{task:04d}_labels.png"))
         targets = []
         for i, m in enumerate(meta):
-            box = _box(labels == i)
+            box = mask_box(labels == i)
             if box is not None:
                 targets.append({**m, "bbox": box, "mask_value": i + 1, "R": obs[i]["R"].tolist(),
                                 "t": obs[i]["t"].tolist()})  # fmt: skip

@@ -16,16 +16,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from dvmcli.crop import crop_square
-from dvmcli.geometry import crop_camera_rotation
+from dvmcli.crop import crop_frame_rotation, crop_square
 
-__all__ = ["PairSampler", "ViewSet", "crop_frame_rotation"]
-
-
-def crop_frame_rotation(K_crop: np.ndarray, size: int) -> np.ndarray:
-    """``Rv`` ``(3,3)``: camera frame -> virtual frame of a ``size`` crop with intrinsics ``K_crop``."""
-    c = torch.tensor([size / 2, size / 2], dtype=torch.float64)
-    return crop_camera_rotation(torch.as_tensor(K_crop, dtype=torch.float64), c).numpy()
+__all__ = ["PairSampler", "ViewSet", "roll_crop"]
 
 
 def roll_crop(img: np.ndarray, mask: np.ndarray, theta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
