@@ -187,3 +187,66 @@ def test_confidence_report_ranks_errors():
     c = score(res, gts)["confidence"]
     assert c["spearman_conf_vs_error"] == pytest.approx(-1)
     assert c["most_confident_half"]["mean_deg"] < c["least_confident_half"]["mean_deg"]
+
+
+@pytest.fixture(scope="module")
+def synth_views(tmp_path_factory):
+    from dvmcli.synth.dataset import SynthConfig, synthesise
+
+    d = tmp_path_factory.mktemp("views")
+    cfg = SynthConfig(split="test", objects=2, views=5, size=64, workers=1, seed=2, pairs_per_object=1)
+    synthesise(d, cfg)
+    return d
+
+
+class _Oracle:
+    """A stand-in estimator that returns the true query rotation (to test the bookkeeping)."""
+
+    class rotation:
+        name = "oracle"
+
+    def __init__(self, truth):
+        self.truth = truth
+        self.calls = []
+
+    def estimate_multi(self, refs, query, **kw):
+        from types import SimpleNamespace
+
+        self.calls.append(len(refs))
+        return SimpleNamespace(query_rotation=self.truth[query])
+
+
+def test_reference_trials_are_nested_and_scored(synth_views):
+    from dvmcli.eval.references import reference_trials, run_references
+
+    trials = reference_trials(synth_views, n_queries=6, max_refs=3, seed=1)
+    assert len(trials) == 6
+    for t in trials:
+        names = [t["query"]["image"]] + [r["image"] for r in t["refs"]]
+        assert len(set(names)) == 4 and len({t["query"]["object"]} | {r["object"] for r in t["refs"]}) == 1
+    truth = {}
+    for line in (synth_views / "views.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        truth[str(synth_views / r["image"])] = np.asarray(r["R"])
+    oracle = _Oracle(truth)
+    rep = run_references(oracle, trials, max_refs=3)
+    assert oracle.calls == [1, 2, 3] * 6
+    assert [row["k"] for row in rep["by_references"]] == [1, 2, 3]
+    for row in rep["by_references"]:
+        assert row["method"]["n"] == 6 and row["method"]["mean_deg"] == pytest.approx(0, abs=1e-4)
+        assert row["baseline"]["mean_deg"] > 1  # references are other views
+    assert rep["failures"] == []
+
+
+def test_eval_references_cli(tmp_path, synth_views):
+    out = tmp_path / "refs.json"
+    args = ["eval", "--references", str(synth_views), "--max-refs", "2", "--num-pairs", "2"]
+    r = CliRunner().invoke(cli, [*args, "--rotation", "matching", "--no-timings", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert [row["k"] for row in rep["by_references"]] == [1, 2] and rep["name"] == "matching"
+    assert all(row["method"]["n"] + len(rep["failures"]) == 2 for row in rep["by_references"])
+    r = CliRunner().invoke(cli, ["eval", "--references", str(tmp_path), "-o", str(out)])
+    assert r.exit_code == 2 and "no views.jsonl" in r.stderr
+    r = CliRunner().invoke(cli, ["eval", "--references", str(synth_views), "--max-refs", "9", "-o", str(out)])
+    assert r.exit_code == 2 and "more than 9 views" in r.stderr

@@ -177,6 +177,19 @@ def test_bad_configs():
         replace(TINY, weighting="some")
     with pytest.raises(ValueError, match="valid: regression, wcv"):
         replace(TINY, head="mlp")
+    with pytest.raises(ValueError, match="valid: conv, patch"):
+        replace(TINY, stem="resnet")
+    with pytest.raises(ValueError, match="needs patch_size 16"):
+        replace(TINY, stem="conv")  # TINY uses 8-pixel patches
+
+
+def test_conv_stem_keeps_the_token_grid():
+    cfg = replace(CONFIGS["lite"], enc_depth=1, cross_depth=1, stem="conv")
+    model = DVMNet(cfg).eval()
+    x = torch.randn(2, 3, 128, 128)
+    with torch.no_grad():
+        out = model(x, x.flip(-1))
+    assert out.rotation.shape == (2, 3, 3) and out.voxel_weight.shape == (2, cfg.grid**3)
 
 
 def test_save_and_load_round_trip(tmp_path):
@@ -245,3 +258,40 @@ def test_correspondence_loss_is_zero_for_perfect_matches():
     out["src_corr"] = xyz  # identity matches against a 90-degree truth
     _, logs = dvmnet_loss(out, R, tgt, tgt, ae_weight=0.0, patch=8, corr_weight=1.0, xyz=xyz)
     assert logs["corr"] == pytest.approx(4 / 9)  # inner voxels (+-1/3)^3: 2 |x_xy|^2
+
+
+def test_cross_entropy_correspondence_loss():
+    from dvmcli.rotation.network import voxel_grid
+
+    n = 4
+    xyz = voxel_grid(n)
+    R = torch.from_numpy(np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])).float()[None]
+    tgt = torch.ones(1, 4, 32, 32)
+    # A 90-degree turn about z maps grid voxels onto grid voxels. The target is a
+    # Gaussian (sigma = half the spacing) around the rotated voxel; the loss is
+    # smallest (the target's entropy) for exactly that assignment.
+    want = R @ xyz
+    d2 = torch.cdist(want[0].t(), xyz.t()).square()[None]
+    sigma = 0.5 * 2 / (n - 1)
+    good = -d2 / (2 * sigma**2)
+    ident = torch.full((1, n**3, n**3), -30.0)
+    ident[0, torch.arange(n**3), torch.arange(n**3)] = 0.0
+    logs_of = {}
+    for name, logits in (("good", good), ("worse", good + 0.5 * torch.randn(good.shape)), ("ident", ident)):
+        out = {"rotation": R, "src_corr": R @ xyz, "assign_log": torch.log_softmax(logits, -1)}
+        _, logs = dvmnet_loss(out, R, tgt, tgt, ae_weight=0.0, patch=8, corr_weight=1.0, xyz=xyz,
+                              corr_kind="ce")  # fmt: skip
+        logs_of[name] = logs["corr"]
+    q = torch.softmax(good, -1)
+    inner = xyz.norm(dim=0) <= 1  # the loss counts voxels inside the unit sphere only
+    entropy = float(-(q * q.log()).sum(-1)[0, inner].mean())
+    assert logs_of["good"] < logs_of["worse"] < logs_of["ident"]
+    assert logs_of["good"] == pytest.approx(entropy, abs=1e-4) and logs_of["ident"] > 10
+    # The gradient with respect to a saturated wrong assignment does not vanish.
+    logits = ident.clone().requires_grad_(True)
+    out = {"rotation": R, "src_corr": R @ xyz, "assign_log": torch.log_softmax(logits, -1)}
+    loss, _ = dvmnet_loss(out, R, tgt, tgt, ae_weight=0.0, patch=8, corr_weight=1.0, xyz=xyz, corr_kind="ce")
+    loss.backward()
+    assert logits.grad.abs().max() > 1e-3
+    with pytest.raises(ValueError, match="valid: ce, l2"):
+        dvmnet_loss(out, R, tgt, tgt, corr_kind="kl")

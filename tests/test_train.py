@@ -6,6 +6,7 @@ import json
 import os
 import socket
 
+import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
@@ -130,3 +131,59 @@ def test_roll_crop_moves_pixels_as_the_camera_roll_does():
     K = np.array([[50.0, 0, S / 2], [0, 50.0, S / 2], [0, 0, 1]])
     u = K @ Rz @ np.linalg.solve(K, [42.0, 12.0, 1.0])
     np.testing.assert_allclose([xs.mean() + 0.5, ys.mean() + 0.5], u[:2] / u[2], atol=0.5)
+
+
+def test_sample_surface_lies_on_the_mesh():
+    from dvmcli.train.data import sample_surface
+
+    # A unit cube's 12 triangles: every sample has one coordinate at +-1.
+    V = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])  # fmt: skip
+    P = sample_surface(V, F, 2000, np.random.default_rng(0))
+    assert P.shape == (2000, 3)
+    np.testing.assert_allclose(np.abs(P).max(axis=1), 1.0, atol=1e-12)
+    assert (np.abs(P) <= 1 + 1e-12).all()
+    # Area-uniform: each of the 6 faces gets about a sixth.
+    axis = np.argmax(np.abs(P), axis=1)
+    face = axis * 2 + (P[np.arange(2000), axis] > 0)
+    assert np.bincount(face, minlength=6).min() > 250
+
+
+@pytest.mark.parametrize("roll", [0.0, 1.0])
+def test_surface_points_follow_the_crop_rotation(data, roll):
+    """The same mesh points in the reference and query voxel frames differ by the
+    batch's crop-frame rotation (up to perspective and box jitter), rolled or not."""
+    from pathlib import Path
+
+    from dvmcli.geometry import geodesic_angle_deg
+    from dvmcli.train.data import PairSampler, ViewSet
+
+    views = ViewSet.load([Path(data)], surface_points=800)
+    s = PairSampler(views, 64, seed=1)
+    s.grid, s.n_points, s.roll_prob = 4, 256, roll
+    b = s.batch(6)
+    assert b["points"].shape == (6, 256, 8)
+    for i in range(6):
+        P = b["points"][i].double().numpy()
+        A, B = P[:, :3] - P[:, :3].mean(0), P[:, 3:6] - P[:, 3:6].mean(0)
+        U, _, Vt = np.linalg.svd(A.T @ B)
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = torch.from_numpy(Vt.T @ D @ U.T)[None]
+        assert float(geodesic_angle_deg(R, b["R"][i : i + 1].double())) < 6.0
+        vis = P[:, 6] > 0
+        assert 0.15 < vis.mean() < 0.95  # about the front half of a closed surface
+        # Visible reference points project onto the reference mask.
+        uv = (P[vis, :2] / (4 / 3) * 32 + 32).astype(int).clip(0, 63)
+        on = b["ref_mask"][i].numpy()[uv[:, 1], uv[:, 0]] > 0.5
+        assert on.mean() > 0.85
+
+
+def test_train_with_surface_losses(tmp_path, data):
+    cfg = TrainConfig(data=(str(data),), out=str(tmp_path / "run"), model_overrides=SMALL, steps=2,
+                      batch=2, log_every=1, warmup=1, surface_weight=1.0, occupancy_weight=1.0,
+                      surface_points=32)  # fmt: skip
+    train(cfg)
+    log = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["surface"]) and r["occ"] > 0 for r in log)
+    assert "surface matching" in (tmp_path / "run" / "model_card.md").read_text()

@@ -352,6 +352,10 @@ def viz(result: Path, output: Path | None) -> None:
 )
 @click.option("--multiview", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="A folder with cameras.jsonl (one static object).")  # fmt: skip
+@click.option("--references", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="A `dvm synth` folder: error of R_q with 1..--max-refs references.")  # fmt: skip
+@click.option("--max-refs", type=click.IntRange(1, 20), default=5, show_default=True,
+              help="Most references per query (--references).")  # fmt: skip
 @click.option("--results", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Score these results instead of running the estimator.")  # fmt: skip
 @click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), required=True,
@@ -370,17 +374,22 @@ def viz(result: Path, output: Path | None) -> None:
 @click.option("--limit", type=click.IntRange(1), default=None, help="Only the first N pairs.")
 @click.option("--name", default=None, help="Label of the method in the report.")
 @estimation_options
-def eval_cmd(pairs, gt, bop, multiview, results, output, plot, save_results, num_pairs, seed, symmetric,
-             no_boxes, limit, name, weights, detector, rotation, device, no_timings) -> None:  # fmt: skip
+def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, plot, save_results, num_pairs,
+             seed, symmetric, no_boxes, limit, name, weights, detector, rotation, device,
+             no_timings) -> None:  # fmt: skip
     """Score the estimator (or given results) against ground truth, beside the identity baseline."""
     from dvmcli.eval.datasets import bop_pairs, load_gt, multiview_pairs
     from dvmcli.eval.metrics import score
     from dvmcli.eval.report import plot_histogram, run_pairs, write_report
     from dvmcli.io.results import load_results
 
-    sources = [x is not None for x in (pairs, bop, multiview)]
+    sources = [x is not None for x in (pairs, bop, multiview, references)]
     if sum(sources) != 1:
-        raise click.UsageError("give exactly one of --pairs (with --gt), --bop or --multiview")
+        raise click.UsageError("give exactly one of --pairs (with --gt), --bop, --multiview or --references")
+    if references is not None:
+        _eval_references(references, max_refs, num_pairs, seed, output, name,
+                         _estimator(weights, detector, rotation, device, no_timings))  # fmt: skip
+        return
     if pairs is not None:
         if gt is None:
             raise click.UsageError("--pairs needs --gt")
@@ -440,6 +449,33 @@ def eval_cmd(pairs, gt, bop, multiview, results, output, plot, save_results, num
     _console().print(f"wrote {output}" + (f" and {plot}" if plot else ""))
 
 
+def _eval_references(folder: Path, max_refs: int, n: int, seed: int, output: Path, name, est) -> None:
+    from rich.table import Table
+
+    from dvmcli.eval.references import reference_trials, run_references
+    from dvmcli.eval.report import write_report
+
+    trials = reference_trials(folder, n, max_refs, seed)
+    label = name or est.rotation.name
+    with _progress() as progress:
+        task = progress.add_task(f"references {label}", total=len(trials))
+        rep = run_references(est, trials, max_refs, lambda: progress.advance(task))
+    rep.update(name=label, source=str(folder), seed=seed)
+    write_report(rep, output)
+    t = Table(title=f"query-rotation error vs references on {folder} ({len(trials)} queries)")
+    for col in ("refs", f"{label} mean", "median", "Acc@30", "mean-of-refs baseline"):
+        t.add_column(col)
+    for row in rep["by_references"]:
+        m, b = row["method"], row["baseline"]
+        if m["n"]:
+            t.add_row(str(row["k"]), f"{m['mean_deg']:.1f}", f"{m['median_deg']:.1f}", f"{m['acc30']:.2f}",
+                      f"{b['mean_deg']:.1f}")  # fmt: skip
+    _console().print(t)
+    if rep["failures"]:
+        _console().print(f"[yellow]{len(rep['failures'])} queries failed[/]; see {output}")
+    _console().print(f"wrote {output}")
+
+
 # ------------------------------------------------------------------- synth
 @cli.command()
 @click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
@@ -493,13 +529,16 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--threads", type=click.IntRange(0), default=None)
 @click.option("--time-limit", "time_limit_s", type=float, default=None, help="Stop and save after seconds.")
 @click.option("--corr-weight", type=float, default=None, help="Weight of the voxel-correspondence loss.")
+@click.option("--corr-kind", type=click.Choice(["ce", "l2"]), default=None,
+              help="Its form: cross-entropy of the assignment (ce) or expected-position L2.")  # fmt: skip
 @click.option("--curriculum", nargs=2, type=(float, int), default=None, metavar="START_DEG STEPS",
               help="Grow the cap on pair rotation from START_DEG to 180 over STEPS.")  # fmt: skip
 @click.option("--roll-prob", type=float, default=None, help="Chance of rolling the query crop in-plane.")
 @click.option("--temperature-anneal", nargs=2, type=(float, int), default=None, metavar="START STEPS",
               help="Anneal the assignment temperature from START to the model's over STEPS.")  # fmt: skip
 def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
-          time_limit_s, corr_weight, curriculum, roll_prob, temperature_anneal) -> None:  # fmt: skip
+          time_limit_s, corr_weight, corr_kind, curriculum, roll_prob,
+          temperature_anneal) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
     import dataclasses
 
@@ -520,7 +559,7 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
     flags = {"data": tuple(map(str, data)) or None, "val_data": tuple(map(str, val_data)) or None,
              "out": str(out) if out else None, "model": model, "init": init, "steps": steps, "batch": batch,
              "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
-             "corr_weight": corr_weight, "roll_prob": roll_prob}  # fmt: skip
+             "corr_weight": corr_weight, "corr_kind": corr_kind, "roll_prob": roll_prob}  # fmt: skip
     if curriculum is not None:
         flags["curriculum_start_deg"], flags["curriculum_steps"] = curriculum
     if temperature_anneal is not None:

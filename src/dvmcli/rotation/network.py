@@ -33,7 +33,7 @@ from torch import Tensor, nn
 
 from dvmcli.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
 
-__all__ = ["CONFIGS", "DVMNet", "DVMNetConfig", "ModelOutput", "dvmnet_loss", "voxel_grid"]
+__all__ = ["CONFIGS", "DVMNet", "DVMNetConfig", "ModelOutput", "dvmnet_loss", "surface_loss", "voxel_grid"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -59,6 +59,7 @@ class DVMNetConfig:
     mask_pool: str = "last-column"  # token mask from the decoder: "last-column" (official) or "patch"
     weighting: str = "both"  # WCV weights: "both", "objectness", "mask" or "none" (ablation)
     head: str = "wcv"  # "wcv" (voxel matching + SVD) or "regression" (6D from pooled tokens, ablation)
+    stem: str = "patch"  # "patch" (one strided conv, CroCo) or "conv" (4 small strided 3x3 convs)
 
     @property
     def grid(self) -> int:
@@ -81,6 +82,10 @@ class DVMNetConfig:
             raise ValueError(f"unknown weighting {self.weighting!r}; valid: both, mask, none, objectness")
         if self.head not in ("wcv", "regression"):
             raise ValueError(f"unknown head {self.head!r}; valid: regression, wcv")
+        if self.stem not in ("patch", "conv"):
+            raise ValueError(f"unknown stem {self.stem!r}; valid: conv, patch")
+        if self.stem == "conv" and self.patch_size != 16:
+            raise ValueError(f"stem 'conv' needs patch_size 16, not {self.patch_size}")
 
 
 CONFIGS: dict[str, DVMNetConfig] = {
@@ -255,12 +260,33 @@ class PatchEmbed(nn.Module):
         return self.proj(x).flatten(2).transpose(1, 2)  # (B, N, dim), token = row * n + col
 
 
+class ConvStem(nn.Module):
+    """Four 3x3 stride-2 convolutions (16 px per token) and a 1x1 projection.
+
+    Same token grid as :class:`PatchEmbed`; early convolutions make a ViT
+    trained from scratch converge much faster (Xiao et al., 2021)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        widths = (3, dim // 8, dim // 4, dim // 2, dim)
+        layers: list[nn.Module] = []
+        for a, b in zip(widths[:-1], widths[1:], strict=True):
+            layers += [nn.Conv2d(a, b, 3, 2, 1, bias=False), nn.BatchNorm2d(b), nn.ReLU(inplace=True)]
+        self.convs = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(dim, dim, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(self.convs(x)).flatten(2).transpose(1, 2)
+
+
 class Encoder(nn.Module):
     """CroCo's encoder: patch embedding, RoPE ViT blocks, final norm (no absolute embedding)."""
 
     def __init__(self, cfg: DVMNetConfig, rope: RoPE2D) -> None:
         super().__init__()
-        self.patch_embed = PatchEmbed(cfg.patch_size, cfg.enc_dim)
+        self.patch_embed = (
+            ConvStem(cfg.enc_dim) if cfg.stem == "conv" else PatchEmbed(cfg.patch_size, cfg.enc_dim)
+        )
         self.enc_blocks = nn.ModuleList(
             Block(cfg.enc_dim, cfg.enc_heads, cfg.mlp_ratio, rope) for _ in range(cfg.enc_depth)
         )
@@ -392,7 +418,8 @@ class DVMNet(nn.Module):
         fs, ft = F.normalize(f_s, dim=1), F.normalize(f_t, dim=1)
         # A training schedule may set `temperature_override`; inference uses the config's.
         temp = getattr(self, "temperature_override", None) or self.cfg.temperature
-        P = torch.softmax(fs.transpose(1, 2) @ ft / temp, dim=-1)  # (B, Ls, Lt)
+        logP = torch.log_softmax(fs.transpose(1, 2) @ ft / temp, dim=-1)  # (B, Ls, Lt)
+        P = logP.exp()
         Pt = P.transpose(1, 2)
         corr = xyz @ Pt  # (B, 3, Ls): expected query position of each reference voxel
         o = 0.5 * (o_s + o_t @ Pt)
@@ -420,9 +447,10 @@ class DVMNet(nn.Module):
         R = torch.where(flip[:, None, None], V @ self.svd_head.reflect.to(V.dtype) @ U.transpose(1, 2), R)
         R = torch.where(finite, R, torch.full_like(R, float("nan")))
         t = corr.mean(-1) - (R @ xyz.mean(-1, keepdim=True).expand(R.shape[0], 3, 1))[..., 0]
-        ent = -(P * torch.log(P.clamp_min(1e-30))).sum(-1)  # (B, Ls)
+        ent = -(P * logP).sum(-1)  # (B, Ls)
         return {"rotation": R, "translation": t, "voxel_weight": w, "src_corr": corr, "H": H,
-                "H_singular_values": S, "assign_max": P.max(-1).values, "assign_entropy": ent}  # fmt: skip
+                "H_singular_values": S, "assign_max": P.max(-1).values, "assign_entropy": ent,
+                "assign_log": logP}  # fmt: skip
 
 
 def dvmnet_loss(
@@ -434,6 +462,7 @@ def dvmnet_loss(
     patch: int = 16,
     corr_weight: float = 0.0,
     xyz: Tensor | None = None,
+    corr_kind: str = "l2",
 ) -> tuple[Tensor, dict[str, float]]:
     """L = L_rot + ae_weight * L_ae (+ corr_weight * L_corr).
 
@@ -444,7 +473,13 @@ def dvmnet_loss(
     paper; off by default): the soft correspondence of every reference voxel
     on the object should sit where the true rotation takes it, ``R_gt x``;
     a dense signal that helps training from scratch. Needs ``xyz`` ``(3, L)``.
+    ``corr_kind``: ``"l2"`` (squared distance of the expected position) or
+    ``"ce"`` (cross-entropy of the soft assignment against a Gaussian around
+    ``R_gt x``, sigma half a voxel). The L2 form's gradient vanishes once the
+    softmax is sharp on a wrong voxel (e.g. on itself); the cross-entropy's does not.
     """
+    if corr_kind not in ("l2", "ce"):
+        raise ValueError(f"unknown corr_kind {corr_kind!r}; valid: ce, l2")
     d = matrix_to_rotation_6d(out["rotation"], "columns") - matrix_to_rotation_6d(R_gt, "columns")
     l_rot = d.square().sum(-1).mean()
     logs = {"rot": float(l_rot.detach())}
@@ -473,11 +508,60 @@ def dvmnet_loss(
         # where a soft assignment (a convex combination of voxel centres) can reach them.
         m = m * (xyz.norm(dim=0) <= 1.0).to(m.dtype)
         want = R_gt.to(xyz.dtype) @ xyz  # (B, 3, L)
-        err = (out["src_corr"] - want).square().sum(1)
+        if corr_kind == "ce" and "assign_log" in out:
+            sigma = 0.5 * 2.0 / (n - 1)  # half the voxel spacing of the [-1, 1] grid
+            w_t = want.transpose(1, 2)  # (B, Ls, 3)
+            d2 = w_t.square().sum(-1, keepdim=True) + xyz.square().sum(0) - 2 * w_t @ xyz  # (B, Ls, Lt)
+            q = torch.softmax(-d2 / (2 * sigma**2), dim=-1)
+            err = -(q * out["assign_log"]).sum(-1)
+        else:
+            err = (out["src_corr"] - want).square().sum(1)
         l_corr = (err * m).sum(-1).div(m.sum(-1).clamp_min(1e-6)).mean()
         logs["corr"] = float(l_corr.detach())
         loss = loss + corr_weight * l_corr
     return loss, logs
+
+
+def surface_loss(out: ModelOutput, points: Tensor, n: int, xyz: Tensor) -> tuple[Tensor, Tensor]:
+    """3-D supervision from mesh points (training only; not in the paper).
+
+    ``points`` ``(B, P, 8)``: each surface sample's voxel coordinates in the
+    reference ``[:3]`` and query ``[3:6]`` grids and whether it is visible in
+    each ``[6]``, ``[7]`` (:func:`dvmcli.train.data.voxel_points`).
+
+    Returns ``(l_match, l_occ)``: the cross-entropy of the soft assignment row
+    of the reference voxel holding each point seen in both views against a
+    Gaussian (sigma half a voxel) around the point's query position, and the
+    binary cross-entropy of both objectness logits against the voxels the
+    surface passes through. Supervising only co-visible surface voxels asks
+    each view for something it can see (appearance at the depth of the
+    surface), where the whole-volume target (``corr_kind``) asks empty voxels
+    to know the rotation.
+    """
+    a, b = points[..., :3], points[..., 3:6]
+    inside_a, inside_b = (a.abs() <= 1).all(-1), (b.abs() <= 1).all(-1)
+    valid = inside_a & inside_b & (points[..., 6] > 0) & (points[..., 7] > 0)  # (B, P)
+
+    def index(p: Tensor) -> Tensor:
+        g = ((p.clamp(-1, 1) + 1) * 0.5 * (n - 1)).round().long()  # (x, y, z) = (w, h, d)
+        return g[..., 2] * n * n + g[..., 1] * n + g[..., 0]
+
+    ia, ib = index(a), index(b)
+    logP = out["assign_log"]  # (B, Ls, Lt)
+    rows = torch.gather(logP, 1, ia[..., None].expand(-1, -1, logP.shape[-1]))  # (B, P, Lt)
+    sigma = 0.5 * 2.0 / (n - 1)
+    x = xyz.to(b.dtype)
+    d2 = b.square().sum(-1, keepdim=True) + x.square().sum(0) - 2 * b @ x  # (B, P, Lt)
+    q = torch.softmax(-d2 / (2 * sigma**2), dim=-1)
+    ce = -(q * rows).sum(-1)
+    vf = valid.to(ce.dtype)
+    l_match = (ce * vf).sum() / vf.sum().clamp_min(1.0)
+    l_occ = ce.new_zeros(())
+    for key, idx, inside in (("occupancy_src", ia, inside_a), ("occupancy_tgt", ib, inside_b)):
+        occ = torch.zeros(points.shape[0], n**3, dtype=ce.dtype, device=ce.device)
+        occ.scatter_(1, idx, inside.to(ce.dtype))
+        l_occ = l_occ + F.binary_cross_entropy_with_logits(out[key][:, 0], occ)
+    return l_match, l_occ
 
 
 def config_from_dict(d: dict) -> DVMNetConfig:

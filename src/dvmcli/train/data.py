@@ -18,7 +18,49 @@ from PIL import Image
 
 from dvmcli.crop import crop_frame_rotation, crop_square
 
-__all__ = ["PairSampler", "ViewSet", "roll_crop"]
+__all__ = ["PairSampler", "ViewSet", "roll_crop", "sample_surface", "voxel_points"]
+
+
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points ``(n, 3)`` uniformly (by area) on the triangles ``F`` ``(M, 3)`` of ``V`` ``(N, 3)``."""
+    tri = V[F]  # (M, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not np.isfinite(area).all() or area.sum() <= 0:
+        return V[rng.integers(len(V), size=n)]
+    k = rng.choice(len(F), size=n, p=area / area.sum())
+    a, b = rng.uniform(size=(2, n, 1))
+    flip = (a + b) > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    t = tri[k]
+    return t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+
+
+def voxel_points(P_cam: np.ndarray, t: np.ndarray, K_crop: np.ndarray, Rv: np.ndarray, size: int, n: int,
+                 zbuf: int = 32, tol: float = 0.2) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Camera-frame points ``(P, 3)`` to the voxel frame of an ``n^3`` grid over a crop.
+
+    ``x, y``: the crop pixel, scaled so token centres land on the grid's
+    ``[-1, 1]`` voxel centres; ``z``: depth in the crop's virtual frame relative
+    to the object origin ``t`` (camera frame), at the same scale as ``x`` at that
+    depth. So ``R_crop`` (reference virtual camera -> query virtual camera) maps
+    a point's reference coordinates to about its query ones. Returns the
+    coordinates ``(P, 3)`` and visibility ``(P,)`` bool (front-most in a
+    ``zbuf x zbuf`` z-buffer of the crop, within ``tol`` voxel units).
+    """
+    k = n / (n - 1)
+    uvw = P_cam @ np.asarray(K_crop).T
+    uv = uvw[:, :2] / uvw[:, 2:3]
+    half = size / 2
+    xy = (uv - half) / half * k
+    z_c = float((Rv @ t)[2])
+    z = ((P_cam @ Rv.T)[:, 2] - z_c) / z_c * K_crop[0, 0] / half * k
+    xyz = np.concatenate([xy, z[:, None]], axis=1)
+    cell = np.clip(((uv / size) * zbuf).astype(np.int64), 0, zbuf - 1)
+    idx = cell[:, 1] * zbuf + cell[:, 0]
+    zmin = np.full(zbuf * zbuf, np.inf)
+    np.minimum.at(zmin, idx, z)
+    inside = (np.abs(xy) <= 1).all(axis=1)
+    return xyz, inside & (z <= zmin[idx] + tol)
 
 
 def roll_crop(img: np.ndarray, mask: np.ndarray, theta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -52,9 +94,13 @@ class ViewSet:
     K: np.ndarray  # (V, 3, 3)
     boxes: np.ndarray  # (V, 4) xyxy, pixels
     groups: list[np.ndarray]  # view indices per object
+    t: np.ndarray | None = None  # (V, 3) object origin in the camera frame
+    points: list[np.ndarray] | None = None  # per group: (P, 3) surface samples, object frame
 
     @classmethod
-    def load(cls, folders: list[Path], limit_objects: int | None = None) -> ViewSet:
+    def load(cls, folders: list[Path], limit_objects: int | None = None, surface_points: int = 0) -> ViewSet:
+        """Views of ``folders``; with ``surface_points`` > 0 also that many samples on
+        each object's mesh (``assets/<object>-*.obj``, written by `dvm synth`)."""
         rows = []
         for folder in folders:
             folder = Path(folder)
@@ -72,12 +118,26 @@ class ViewSet:
         index: dict[tuple[str, str], list[int]] = {}
         for i, r in enumerate(rows):
             index.setdefault((str(r["_dir"]), r["object"]), []).append(i)
-        groups = [np.asarray(v) for v in index.values() if len(v) >= 2]
+        keys = [k for k, v in index.items() if len(v) >= 2]
+        groups = [np.asarray(index[k]) for k in keys]
+        points = None
+        if surface_points > 0:
+            from dvmcli.synth.assets import load_obj
+
+            rng = np.random.default_rng(0)
+            points = []
+            for folder, name in keys:
+                found = sorted((Path(folder) / "assets").glob(f"{name}-*.obj"))
+                if not found:
+                    raise FileNotFoundError(f"{folder}/assets: no mesh for {name} (surface points need it)")
+                V, F, _, _ = load_obj(found[0])
+                points.append(sample_surface(V, F, surface_points, rng).astype(np.float64))
         return cls(
             images=images, masks=masks,
             R=np.asarray([r["R"] for r in rows], dtype=np.float64),
             K=np.asarray([r["K"] for r in rows], dtype=np.float64),
             boxes=np.asarray([r["bbox"] for r in rows], dtype=np.float64), groups=groups,
+            t=np.asarray([r["t"] for r in rows], dtype=np.float64), points=points,
         )  # fmt: skip
 
 
@@ -92,6 +152,8 @@ class PairSampler:
         self.colour = colour  # brightness/contrast jitter amplitude
         self.max_angle_deg = 180.0  # curriculum cap on the pairs' relative rotation
         self.roll_prob = 0.0  # chance of rolling the query crop in-plane by a random angle
+        self.n_points = 0  # surface points per pair in each batch (needs ViewSet surface points)
+        self.grid = size // 16  # voxels per side of the model the points are for
         # Relative rotation angles within each object's views, for the curriculum.
         self._angles = []
         for g in views.groups:
@@ -99,7 +161,7 @@ class PairSampler:
             tr = np.einsum("aij,bij->ab", R, R)  # trace(R_a R_b^T)
             self._angles.append(np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1))))
 
-    def _crop(self, i: int, jitter: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _crop(self, i: int, jitter: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         x0, y0, x1, y1 = self.v.boxes[i]
         if jitter and self.jitter > 0:
             s = max(x1 - x0, y1 - y0)
@@ -110,13 +172,13 @@ class PairSampler:
             x0, y0, x1, y1 = cx - hw, cy - hh, cx + hw, cy + hh
         img, cp = crop_square(self.v.images[i], (x0, y0, x1, y1), self.size)
         mask, _ = crop_square(self.v.masks[i], (x0, y0, x1, y1), self.size)
-        Rv = crop_frame_rotation(cp.crop_K(self.v.K[i]), self.size)
-        return img, mask, Rv
+        Kc = cp.crop_K(self.v.K[i])
+        return img, mask, crop_frame_rotation(Kc, self.size), Kc
 
     def batch(self, n: int, jitter: bool = True) -> dict[str, torch.Tensor]:
         """``ref``/``query`` uint8 ``(n, S, S, 3)``, masks ``(n, S, S)`` float, ``R`` ``(n, 3, 3)``
         crop-frame relative rotations, ``R_cam`` camera-frame ones."""
-        refs, qs, mr, mq, Rs, Rc = [], [], [], [], [], []
+        refs, qs, mr, mq, Rs, Rc, pts = [], [], [], [], [], [], []
         for _ in range(n):
             gi = int(self.rng.integers(len(self.v.groups)))
             g = self.v.groups[gi]
@@ -126,14 +188,23 @@ class PairSampler:
             ok = np.flatnonzero(ang <= self.max_angle_deg)
             ib = int(self.rng.choice(ok)) if len(ok) else int(np.argmin(ang))
             a, b = g[ia], g[ib]
-            ia, ma, Ra = self._crop(int(a), jitter)
-            ib, mb, Rb = self._crop(int(b), jitter)
+            ia, ma, Ra, Ka = self._crop(int(a), jitter)
+            ib, mb, Rb, Kb = self._crop(int(b), jitter)
+            Rz = np.eye(3)
             if jitter and self.roll_prob > 0 and self.rng.uniform() < self.roll_prob:
                 # Rolling the query image about its centre is rolling its virtual camera:
                 # R_q -> Rz(theta) R_q. Identity matching is then wrong, so features must
                 # describe content, not position.
                 ib, mb, Rz = roll_crop(ib, mb, float(self.rng.uniform(-np.pi, np.pi)))
                 Rb = Rz @ Rb
+            if self.v.points is not None and self.n_points > 0:
+                X = self.v.points[gi][self.rng.choice(len(self.v.points[gi]), self.n_points, replace=False)]
+                ta, tb = self.v.t[a], self.v.t[b]
+                pa, va = voxel_points(X @ self.v.R[a].T + ta, ta, Ka, Ra, self.size, self.grid)
+                pb, vb = voxel_points(X @ self.v.R[b].T + tb, tb, Kb, Rz.T @ Rb, self.size, self.grid)
+                # A roll turns the query's x, y about the crop centre; depth is unchanged.
+                pb = pb @ Rz.T
+                pts.append(np.concatenate([pa, pb, va[:, None], vb[:, None]], axis=1))
             dR = self.v.R[b] @ self.v.R[a].T
             refs.append(ia)
             qs.append(ib)
@@ -147,6 +218,9 @@ class PairSampler:
             "query_mask": torch.from_numpy(np.stack(mq)).float() / 255,
             "R": torch.from_numpy(np.stack(Rs)).float(), "R_cam": torch.from_numpy(np.stack(Rc)).float(),
         }  # fmt: skip
+        if pts:
+            # (n, P, 8): reference voxel xyz, query voxel xyz, visible in reference, in query.
+            out["points"] = torch.from_numpy(np.stack(pts)).float()
         if jitter and self.colour > 0:
             for key in ("ref", "query"):
                 x = out[key].float()

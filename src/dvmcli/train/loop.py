@@ -15,7 +15,7 @@ import torch
 
 from dvmcli.geometry import geodesic_angle_deg
 from dvmcli.rotation.checkpoint import load_official_state_dict, save_model
-from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, dvmnet_loss, normalise_images
+from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, dvmnet_loss, normalise_images, surface_loss
 from dvmcli.rotation.weights import load_state_dict
 from dvmcli.train.data import PairSampler, ViewSet
 
@@ -39,6 +39,10 @@ class TrainConfig:
     warmup: int = 200  # linear warm-up steps, then cosine decay to 5% of lr
     ae_weight: float = 1.0  # weight of the image + mask reconstruction loss L_ae
     corr_weight: float = 0.0  # weight of the voxel-correspondence loss (not in the paper; 0: off)
+    corr_kind: str = "ce"  # its form: "ce" (cross-entropy of the assignment) or "l2" (expected position)
+    surface_weight: float = 0.0  # weight of matching co-visible surface points (not in the paper)
+    occupancy_weight: float = 0.0  # weight of objectness vs voxels the surface crosses (not in the paper)
+    surface_points: int = 256  # surface samples per pair for those two losses
     curriculum_start_deg: float = 180.0  # cap on pair rotation at step 0 (180: no curriculum)
     curriculum_steps: int = 0  # steps over which the cap grows linearly to 180 degrees
     roll_prob: float = 0.0  # chance of an in-plane roll of the query crop (augmentation)
@@ -98,7 +102,7 @@ def _plot(log: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     st = [r["step"] for r in log if "loss" in r]
-    for key in ("loss", "rot", "ae", "corr"):
+    for key in ("loss", "rot", "ae", "corr", "surface", "occ"):
         ys = [r[key] for r in log if key in r]
         if ys:
             ax[0].plot(st[: len(ys)], ys, label=key)
@@ -132,7 +136,9 @@ def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int
         f"- data: {', '.join(cfg.data)} (held-out: {', '.join(cfg.val_data) or 'none'})",
         f"- steps: {step} of {cfg.steps}, batch {cfg.batch} per process, lr {cfg.lr}, seed {cfg.seed}",
         f"- losses: 6D rotation + {cfg.ae_weight} x L_ae"
-        + (f" + {cfg.corr_weight} x voxel correspondence" if cfg.corr_weight else "")
+        + (f" + {cfg.corr_weight} x voxel correspondence ({cfg.corr_kind})" if cfg.corr_weight else "")
+        + (f" + {cfg.surface_weight} x surface matching" if cfg.surface_weight else "")
+        + (f" + {cfg.occupancy_weight} x surface occupancy" if cfg.occupancy_weight else "")
         + (f"; query roll augmentation p={cfg.roll_prob}" if cfg.roll_prob else ""),
         f"- started from: {cfg.init or 'random initialisation'}",
         f"- wall time of this run: {wall / 60:.1f} min",
@@ -185,9 +191,13 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         load_official_state_dict(model, load_state_dict(resolve_weights(cfg.init).path))
     model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    views = ViewSet.load([Path(d) for d in cfg.data])
+    use_surface = cfg.surface_weight > 0 or cfg.occupancy_weight > 0
+    n_surface = 4 * cfg.surface_points if use_surface else 0
+    views = ViewSet.load([Path(d) for d in cfg.data], surface_points=n_surface)
     sampler = PairSampler(views, mcfg.img_size, seed=cfg.seed + 1000 * rank)
     sampler.roll_prob = cfg.roll_prob
+    sampler.grid = mcfg.grid
+    sampler.n_points = cfg.surface_points if use_surface else 0
     val = None
     if cfg.val_data and rank == 0:
         val = PairSampler(ViewSet.load([Path(d) for d in cfg.val_data]), mcfg.img_size, seed=7)
@@ -229,8 +239,12 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         loss, logs = dvmnet_loss(
             o, b["R"].to(device), _targets(b, "ref", "ref_mask").to(device),
             _targets(b, "query", "query_mask").to(device), cfg.ae_weight, mcfg.patch_size,
-            cfg.corr_weight, model.xyz,
+            cfg.corr_weight, model.xyz, cfg.corr_kind,
         )  # fmt: skip
+        if use_surface and "assign_log" in o:
+            l_match, l_occ = surface_loss(o, b["points"].to(device), mcfg.grid, model.xyz)
+            loss = loss + cfg.surface_weight * l_match + cfg.occupancy_weight * l_occ
+            logs["surface"], logs["occ"] = float(l_match.detach()), float(l_occ.detach())
         opt.zero_grad(set_to_none=True)
         if torch.isfinite(loss):
             loss.backward()
