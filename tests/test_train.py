@@ -187,3 +187,28 @@ def test_train_with_surface_losses(tmp_path, data):
     log = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert all(np.isfinite(r["surface"]) and r["occ"] > 0 for r in log)
     assert "surface matching" in (tmp_path / "run" / "model_card.md").read_text()
+
+
+def test_pretext_stage_trains_the_encoder_only(tmp_path, data):
+    from dvmcli.rotation.network import DVMNet
+
+    cfg = TrainConfig(data=(str(data),), out=str(tmp_path / "pre"), model_overrides=SMALL, steps=2,
+                      batch=2, log_every=1, warmup=1, token_weight=1.0, pretext=True,
+                      surface_points=32)  # fmt: skip
+    s = train(cfg)
+    log = [json.loads(x) for x in (tmp_path / "pre" / "log.jsonl").read_text().splitlines()]
+    assert all("token" in r and 0 <= r["token_top1"] <= 1 and "err_deg" not in r for r in log)
+    trained = s["model"]
+    torch.manual_seed(cfg.seed)  # as train() does before building the model
+    fresh = DVMNet(trained.cfg)
+    # The encoder moved; the decoder (no gradient in this stage) kept its initial values.
+    assert not torch.equal(trained.backbone.patch_embed.proj.weight, fresh.backbone.patch_embed.proj.weight)
+    assert torch.equal(trained.prediction_head[1].weight, fresh.prediction_head[1].weight)
+    # A second stage starts from it.
+    train(TrainConfig(data=(str(data),), out=str(tmp_path / "full"), model_overrides=SMALL, steps=1, batch=2,
+                      init=str(tmp_path / "pre" / "model.safetensors"), surface_weight=1.0,
+                      token_weight=0.5, surface_points=32))  # fmt: skip
+    with pytest.raises(ValueError, match="token_weight"):
+        train(TrainConfig(data=(str(data),), out=str(tmp_path / "x"), model_overrides=SMALL, pretext=True))
+    r = CliRunner().invoke(cli, ["train", "--data", str(data), "--out", str(tmp_path / "y"), "--pretext"])
+    assert r.exit_code == 2 and "--token-weight" in r.stderr

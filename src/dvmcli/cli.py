@@ -531,14 +531,22 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--corr-weight", type=float, default=None, help="Weight of the voxel-correspondence loss.")
 @click.option("--corr-kind", type=click.Choice(["ce", "l2"]), default=None,
               help="Its form: cross-entropy of the assignment (ce) or expected-position L2.")  # fmt: skip
+@click.option("--surface-weight", type=float, default=None,
+              help="Weight of matching co-visible mesh surface points (3-D supervision).")  # fmt: skip
+@click.option("--occupancy-weight", type=float, default=None,
+              help="Weight of objectness against the voxels the mesh surface crosses.")  # fmt: skip
+@click.option("--token-weight", type=float, default=None,
+              help="Weight of 2-D token matching of co-visible surface points.")  # fmt: skip
+@click.option("--pretext", is_flag=True, default=None,
+              help="First stage: train only encoder + cross-attention on token matching.")  # fmt: skip
 @click.option("--curriculum", nargs=2, type=(float, int), default=None, metavar="START_DEG STEPS",
               help="Grow the cap on pair rotation from START_DEG to 180 over STEPS.")  # fmt: skip
 @click.option("--roll-prob", type=float, default=None, help="Chance of rolling the query crop in-plane.")
 @click.option("--temperature-anneal", nargs=2, type=(float, int), default=None, metavar="START STEPS",
               help="Anneal the assignment temperature from START to the model's over STEPS.")  # fmt: skip
 def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
-          time_limit_s, corr_weight, corr_kind, curriculum, roll_prob,
-          temperature_anneal) -> None:  # fmt: skip
+          time_limit_s, corr_weight, corr_kind, surface_weight, occupancy_weight, token_weight, pretext,
+          curriculum, roll_prob, temperature_anneal) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
     import dataclasses
 
@@ -559,7 +567,9 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
     flags = {"data": tuple(map(str, data)) or None, "val_data": tuple(map(str, val_data)) or None,
              "out": str(out) if out else None, "model": model, "init": init, "steps": steps, "batch": batch,
              "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
-             "corr_weight": corr_weight, "corr_kind": corr_kind, "roll_prob": roll_prob}  # fmt: skip
+             "corr_weight": corr_weight, "corr_kind": corr_kind, "roll_prob": roll_prob,
+             "surface_weight": surface_weight, "occupancy_weight": occupancy_weight,
+             "token_weight": token_weight, "pretext": pretext}  # fmt: skip
     if curriculum is not None:
         flags["curriculum_start_deg"], flags["curriculum_steps"] = curriculum
     if temperature_anneal is not None:
@@ -582,11 +592,17 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
         raise InputError("no training data: give --data DIR (made by `dvm synth --split train`)")
     if cfg.model not in CONFIGS:
         raise InputError(f"unknown model {cfg.model!r}; valid names: {', '.join(sorted(CONFIGS))}")
+    if cfg.corr_kind not in ("ce", "l2"):
+        raise InputError(f"unknown corr_kind {cfg.corr_kind!r}; valid: ce, l2")
+    if cfg.pretext and cfg.token_weight <= 0:
+        raise InputError("--pretext trains on token matching alone: give --token-weight > 0")
     with _progress() as progress:
         task = progress.add_task("training", total=cfg.steps)
 
         def tick(step: int, total: int, rec: dict) -> None:
             extra = f" val {rec['val']['mean_deg']:.1f} deg" if "val" in rec else ""
+            if "token_top1" in rec:
+                extra += f" token top-1 {rec['token_top1']:.2f}"
             desc = f"loss {rec['loss']:.3f} {rec['pairs_per_s']:.0f} pairs/s{extra}"
             progress.update(task, completed=step, description=desc)
 

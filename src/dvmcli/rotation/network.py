@@ -33,7 +33,16 @@ from torch import Tensor, nn
 
 from dvmcli.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
 
-__all__ = ["CONFIGS", "DVMNet", "DVMNetConfig", "ModelOutput", "dvmnet_loss", "surface_loss", "voxel_grid"]
+__all__ = [
+    "CONFIGS",
+    "DVMNet",
+    "DVMNetConfig",
+    "ModelOutput",
+    "dvmnet_loss",
+    "surface_loss",
+    "token_match_loss",
+    "voxel_grid",
+]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -381,9 +390,9 @@ class DVMNet(nn.Module):
             return px[:, :, :, -1, 3].mean(-1)
         return px[..., 3].mean(dim=(-1, -2))
 
-    def forward(self, ref: Tensor, query: Tensor) -> ModelOutput:
-        cfg, n = self.cfg, self.cfg.grid
-        B = ref.shape[0]
+    def encode(self, ref: Tensor, query: Tensor) -> tuple[Tensor, Tensor]:
+        """Encoder and cross-attention: tokens ``(B, N, enc_dim)`` of each view
+        (token ``row * n + col``), each having attended to the other view."""
         enc_src = self.backbone(ref, self.pos)
         enc_tgt = self.backbone(query, self.pos)
         src, tgt = enc_src, enc_tgt
@@ -391,6 +400,12 @@ class DVMNet(nn.Module):
             src = blk(src, enc_tgt, self.pos, self.pos)
         for blk in self.cross_att_blocks_tgt:
             tgt = blk(tgt, enc_src, self.pos, self.pos)
+        return src, tgt
+
+    def forward(self, ref: Tensor, query: Tensor) -> ModelOutput:
+        cfg, n = self.cfg, self.cfg.grid
+        B = ref.shape[0]
+        src, tgt = self.encode(ref, query)
         f_s, o_s, d_s = self._voxels(src)
         f_t, o_t, d_t = self._voxels(tgt)
         pred_src, pred_tgt = self._decode(d_s), self._decode(d_t)
@@ -398,7 +413,7 @@ class DVMNet(nn.Module):
         m_s = self._token_mask(pred_src).repeat(1, n)[:, None]  # (B, 1, L)
         m_t = self._token_mask(pred_tgt).repeat(1, n)[:, None]
         out = ModelOutput(pred_src=pred_src, pred_tgt=pred_tgt, occupancy_src=o_s, occupancy_tgt=o_t,
-                          img_mask_src=m_s, img_mask_tgt=m_t)  # fmt: skip
+                          img_mask_src=m_s, img_mask_tgt=m_t, tokens_src=src, tokens_tgt=tgt)  # fmt: skip
         if cfg.head == "regression":
             pooled = torch.cat((src.mean(1), tgt.mean(1)), dim=-1)
             out["rotation"] = rotation_6d_to_matrix(self.reg_head(pooled), "columns")
@@ -562,6 +577,34 @@ def surface_loss(out: ModelOutput, points: Tensor, n: int, xyz: Tensor) -> tuple
         occ.scatter_(1, idx, inside.to(ce.dtype))
         l_occ = l_occ + F.binary_cross_entropy_with_logits(out[key][:, 0], occ)
     return l_match, l_occ
+
+
+def token_match_loss(
+    tokens_src: Tensor, tokens_tgt: Tensor, points: Tensor, n: int, temperature: float = 0.1
+) -> tuple[Tensor, Tensor]:
+    """2-D token correspondence (training only; not in the paper): for each surface
+    point seen in both views, cross-entropy of the cosine-similarity softmax of its
+    reference token over the query tokens against the token it falls in.
+
+    Tokens ``(B, n*n, C)``; ``points`` ``(B, P, 8)`` as in :func:`surface_loss`.
+    A simpler task than the voxel one (no depth), so a from-scratch encoder gets
+    content-based, view-invariant tokens first. Returns ``(loss, top-1 accuracy)``.
+    """
+    a, b = points[..., :3], points[..., 3:6]
+    valid = (points[..., 6] > 0) & (points[..., 7] > 0) & (a.abs() <= 1).all(-1) & (b.abs() <= 1).all(-1)
+
+    def token(p: Tensor) -> Tensor:
+        g = ((p[..., :2].clamp(-1, 1) + 1) * 0.5 * (n - 1)).round().long()
+        return g[..., 1] * n + g[..., 0]
+
+    ia, ib = token(a), token(b)
+    sim = F.normalize(tokens_src, dim=-1) @ F.normalize(tokens_tgt, dim=-1).transpose(1, 2) / temperature
+    rows = torch.gather(sim, 1, ia[..., None].expand(-1, -1, sim.shape[-1]))  # (B, P, N)
+    ce = F.cross_entropy(rows.reshape(-1, rows.shape[-1]), ib.reshape(-1), reduction="none").reshape(ia.shape)
+    vf = valid.to(ce.dtype)
+    denom = vf.sum().clamp_min(1.0)
+    top1 = ((rows.argmax(-1) == ib).to(ce.dtype) * vf).sum() / denom
+    return (ce * vf).sum() / denom, top1.detach()
 
 
 def config_from_dict(d: dict) -> DVMNetConfig:

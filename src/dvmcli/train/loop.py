@@ -15,7 +15,15 @@ import torch
 
 from dvmcli.geometry import geodesic_angle_deg
 from dvmcli.rotation.checkpoint import load_official_state_dict, save_model
-from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, dvmnet_loss, normalise_images, surface_loss
+from dvmcli.rotation.network import (
+    CONFIGS,
+    DVMNet,
+    DVMNetConfig,
+    dvmnet_loss,
+    normalise_images,
+    surface_loss,
+    token_match_loss,
+)
 from dvmcli.rotation.weights import load_state_dict
 from dvmcli.train.data import PairSampler, ViewSet
 
@@ -42,7 +50,9 @@ class TrainConfig:
     corr_kind: str = "ce"  # its form: "ce" (cross-entropy of the assignment) or "l2" (expected position)
     surface_weight: float = 0.0  # weight of matching co-visible surface points (not in the paper)
     occupancy_weight: float = 0.0  # weight of objectness vs voxels the surface crosses (not in the paper)
-    surface_points: int = 256  # surface samples per pair for those two losses
+    token_weight: float = 0.0  # weight of 2-D token matching of co-visible surface points (not in the paper)
+    surface_points: int = 256  # surface samples per pair for those three losses
+    pretext: bool = False  # a first stage: train encoder + cross-attention on token matching alone
     curriculum_start_deg: float = 180.0  # cap on pair rotation at step 0 (180: no curriculum)
     curriculum_steps: int = 0  # steps over which the cap grows linearly to 180 degrees
     roll_prob: float = 0.0  # chance of an in-plane roll of the query crop (augmentation)
@@ -102,7 +112,7 @@ def _plot(log: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     st = [r["step"] for r in log if "loss" in r]
-    for key in ("loss", "rot", "ae", "corr", "surface", "occ"):
+    for key in ("loss", "rot", "ae", "corr", "surface", "occ", "token"):
         ys = [r[key] for r in log if key in r]
         if ys:
             ax[0].plot(st[: len(ys)], ys, label=key)
@@ -138,6 +148,8 @@ def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int
         f"- losses: 6D rotation + {cfg.ae_weight} x L_ae"
         + (f" + {cfg.corr_weight} x voxel correspondence ({cfg.corr_kind})" if cfg.corr_weight else "")
         + (f" + {cfg.surface_weight} x surface matching" if cfg.surface_weight else "")
+        + (f" + {cfg.token_weight} x token matching" if cfg.token_weight else "")
+        + (" (pretext stage: encoder only)" if cfg.pretext else "")
         + (f" + {cfg.occupancy_weight} x surface occupancy" if cfg.occupancy_weight else "")
         + (f"; query roll augmentation p={cfg.roll_prob}" if cfg.roll_prob else ""),
         f"- started from: {cfg.init or 'random initialisation'}",
@@ -163,6 +175,17 @@ def _save_ckpt(path: Path, model, opt, step: int, sampler: PairSampler, log: lis
     torch.save(state, tmp)
     os.replace(tmp, path)
     (path.parent / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+
+
+class _Encoder(torch.nn.Module):
+    """The network's encoder + cross-attention as a module (so DDP can wrap the pretext stage)."""
+
+    def __init__(self, model: DVMNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, ref: torch.Tensor, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.encode(ref, query)
 
 
 def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = None) -> dict:
@@ -191,7 +214,9 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         load_official_state_dict(model, load_state_dict(resolve_weights(cfg.init).path))
     model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    use_surface = cfg.surface_weight > 0 or cfg.occupancy_weight > 0
+    if cfg.pretext and cfg.token_weight <= 0:
+        raise ValueError("pretext training needs token_weight > 0 (token matching is its only loss)")
+    use_surface = cfg.surface_weight > 0 or cfg.occupancy_weight > 0 or cfg.token_weight > 0
     n_surface = 4 * cfg.surface_points if use_surface else 0
     views = ViewSet.load([Path(d) for d in cfg.data], surface_points=n_surface)
     sampler = PairSampler(views, mcfg.img_size, seed=cfg.seed + 1000 * rank)
@@ -212,11 +237,12 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         sampler.rng.bit_generator.state = json.loads(st["np_rng"])
         if (out / "log.jsonl").exists():
             log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines() if x.strip()]
-    net = model
+    net = _Encoder(model) if cfg.pretext else model
     if ddp:
         from torch.nn.parallel import DistributedDataParallel
 
-        net = DistributedDataParallel(model)
+        # In the pretext stage the decoder and heads get no gradient.
+        net = DistributedDataParallel(net, find_unused_parameters=cfg.pretext)
     (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": asdict(mcfg)}, indent=2))
     model.train()
     t_start = time.perf_counter()
@@ -235,13 +261,23 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             sampler.max_angle_deg = cfg.curriculum_start_deg + frac * (180.0 - cfg.curriculum_start_deg)
         b = sampler.batch(cfg.batch)
         ref, query = normalise_images(b["ref"]).to(device), normalise_images(b["query"]).to(device)
-        o = net(ref, query)
-        loss, logs = dvmnet_loss(
-            o, b["R"].to(device), _targets(b, "ref", "ref_mask").to(device),
-            _targets(b, "query", "query_mask").to(device), cfg.ae_weight, mcfg.patch_size,
-            cfg.corr_weight, model.xyz, cfg.corr_kind,
-        )  # fmt: skip
-        if use_surface and "assign_log" in o:
+        if cfg.pretext:
+            src, tgt = net(ref, query)
+            o = {"tokens_src": src, "tokens_tgt": tgt}
+            loss, logs = torch.zeros((), device=device), {}
+        else:
+            o = net(ref, query)
+            loss, logs = dvmnet_loss(
+                o, b["R"].to(device), _targets(b, "ref", "ref_mask").to(device),
+                _targets(b, "query", "query_mask").to(device), cfg.ae_weight, mcfg.patch_size,
+                cfg.corr_weight, model.xyz, cfg.corr_kind,
+            )  # fmt: skip
+        if cfg.token_weight > 0:
+            pts = b["points"].to(device)
+            l_tok, top1 = token_match_loss(o["tokens_src"], o["tokens_tgt"], pts, mcfg.grid)
+            loss = loss + cfg.token_weight * l_tok
+            logs["token"], logs["token_top1"] = float(l_tok.detach()), float(top1)
+        if (cfg.surface_weight > 0 or cfg.occupancy_weight > 0) and "assign_log" in o:
             l_match, l_occ = surface_loss(o, b["points"].to(device), mcfg.grid, model.xyz)
             loss = loss + cfg.surface_weight * l_match + cfg.occupancy_weight * l_occ
             logs["surface"], logs["occ"] = float(l_match.detach()), float(l_occ.detach())
@@ -253,8 +289,9 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
                 opt.step()
         with torch.no_grad():
             R_gt = b["R"].double()
-            logs["err_deg"] = float(geodesic_angle_deg(o["rotation"].detach().double().cpu(), R_gt).mean())
             logs["identity_deg"] = float(geodesic_angle_deg(torch.eye(3, dtype=torch.float64), R_gt).mean())
+        if "rotation" in o:
+            logs["err_deg"] = float(geodesic_angle_deg(o["rotation"].detach().double().cpu(), R_gt).mean())
         step += 1
         n_pairs += cfg.batch * world
         for k, v in {"loss": float(loss.detach()), **logs}.items():
@@ -266,7 +303,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
                    "wall_s": time.perf_counter() - t_start,
                    "max_angle_deg": sampler.max_angle_deg}  # fmt: skip
             acc, t_log, n_pairs = {}, time.perf_counter(), 0
-            if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+            if val is not None and not cfg.pretext and (step % cfg.val_every == 0 or step == cfg.steps):
                 rec["val"] = evaluate_sampler(model, val, cfg.val_pairs)
             log.append(rec)
             if progress:
