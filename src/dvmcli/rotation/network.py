@@ -537,6 +537,23 @@ def dvmnet_loss(
     return loss, logs
 
 
+def _split_points(points: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """``(B, P, 8)`` surface samples -> reference xyz, query xyz ``(B, P, 3)``, inside the
+    reference grid, inside the query grid, and seen in both views and inside both ``(B, P)``."""
+    a, b = points[..., :3], points[..., 3:6]
+    inside_a, inside_b = (a.abs() <= 1).all(-1), (b.abs() <= 1).all(-1)
+    covisible = inside_a & inside_b & (points[..., 6] > 0) & (points[..., 7] > 0)
+    return a, b, inside_a, inside_b, covisible
+
+
+def _cell(p: Tensor, n: int, dims: int) -> Tensor:
+    """Index of the voxel (``dims=3``, ``d n^2 + h n + w``) or token (``dims=2``,
+    ``h n + w``) nearest to grid coordinates ``p`` ``(..., 3)`` in [-1, 1]."""
+    g = ((p[..., :dims].clamp(-1, 1) + 1) * 0.5 * (n - 1)).round().long()  # (x, y, z) = (w, h, d)
+    idx = g[..., 1] * n + g[..., 0]
+    return idx + g[..., 2] * n * n if dims == 3 else idx
+
+
 def surface_loss(out: ModelOutput, points: Tensor, n: int, xyz: Tensor) -> tuple[Tensor, Tensor]:
     """3-D supervision from mesh points (training only; not in the paper).
 
@@ -553,15 +570,8 @@ def surface_loss(out: ModelOutput, points: Tensor, n: int, xyz: Tensor) -> tuple
     surface), where the whole-volume target (``corr_kind``) asks empty voxels
     to know the rotation.
     """
-    a, b = points[..., :3], points[..., 3:6]
-    inside_a, inside_b = (a.abs() <= 1).all(-1), (b.abs() <= 1).all(-1)
-    valid = inside_a & inside_b & (points[..., 6] > 0) & (points[..., 7] > 0)  # (B, P)
-
-    def index(p: Tensor) -> Tensor:
-        g = ((p.clamp(-1, 1) + 1) * 0.5 * (n - 1)).round().long()  # (x, y, z) = (w, h, d)
-        return g[..., 2] * n * n + g[..., 1] * n + g[..., 0]
-
-    ia, ib = index(a), index(b)
+    a, b, inside_a, inside_b, valid = _split_points(points)
+    ia, ib = _cell(a, n, 3), _cell(b, n, 3)
     logP = out["assign_log"]  # (B, Ls, Lt)
     rows = torch.gather(logP, 1, ia[..., None].expand(-1, -1, logP.shape[-1]))  # (B, P, Lt)
     sigma = 0.5 * 2.0 / (n - 1)
@@ -590,14 +600,8 @@ def token_match_loss(
     A simpler task than the voxel one (no depth), so a from-scratch encoder gets
     content-based, view-invariant tokens first. Returns ``(loss, top-1 accuracy)``.
     """
-    a, b = points[..., :3], points[..., 3:6]
-    valid = (points[..., 6] > 0) & (points[..., 7] > 0) & (a.abs() <= 1).all(-1) & (b.abs() <= 1).all(-1)
-
-    def token(p: Tensor) -> Tensor:
-        g = ((p[..., :2].clamp(-1, 1) + 1) * 0.5 * (n - 1)).round().long()
-        return g[..., 1] * n + g[..., 0]
-
-    ia, ib = token(a), token(b)
+    a, b, _, _, valid = _split_points(points)
+    ia, ib = _cell(a, n, 2), _cell(b, n, 2)
     sim = F.normalize(tokens_src, dim=-1) @ F.normalize(tokens_tgt, dim=-1).transpose(1, 2) / temperature
     rows = torch.gather(sim, 1, ia[..., None].expand(-1, -1, sim.shape[-1]))  # (B, P, N)
     ce = F.cross_entropy(rows.reshape(-1, rows.shape[-1]), ib.reshape(-1), reduction="none").reshape(ia.shape)
