@@ -7,7 +7,7 @@
 #       --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl pybullet==3.2.7
 # Then run it with carry [".whl"] and a 600 s timeout; what comes back is under $OUT:
 # model.safetensors, log.jsonl, loss.png, model_card.md, synth_meta.json.
-#   INIT=weights/training/dvmnet-lite-pretext.safetensors to continue from a committed stage-1 encoder.
+#   INIT=weights/dvmnet-lite-wip.safetensors to continue from the bundled weights.
 set -euo pipefail
 START=$(date +%s)
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl
