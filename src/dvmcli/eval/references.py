@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from dvmcli.errors import InputError
+from dvmcli.eval.metrics import summarise
 from dvmcli.geometry import average_rotations_6d, geodesic_angle_deg
 
 __all__ = ["reference_trials", "run_references"]
@@ -51,16 +52,6 @@ def reference_trials(folder: str | Path, n_queries: int = 50, max_refs: int = 5,
         pick = rng.choice(len(views), max_refs + 1, replace=False)
         trials.append({"query": views[int(pick[0])], "refs": [views[int(i)] for i in pick[1:]]})
     return trials
-
-
-def _summary(errors: list[float]) -> dict:
-    e = np.asarray(errors, dtype=np.float64)
-    return {
-        "n": int(e.size),
-        "mean_deg": float(e.mean()) if e.size else None,
-        "median_deg": float(np.median(e)) if e.size else None,
-        "acc30": float((e <= 30).mean()) if e.size else None,
-    }
 
 
 def run_references(
@@ -106,7 +97,7 @@ def run_references(
         "max_refs": max_refs,
         "trials": len(trials),
         "by_references": [
-            {"k": k, "method": _summary(method[k]), "baseline": _summary(base[k])}
+            {"k": k, "method": summarise(method[k]), "baseline": summarise(base[k])}
             for k in range(1, max_refs + 1)
         ],
         "failures": failures,

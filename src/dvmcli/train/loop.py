@@ -136,6 +136,15 @@ def _plot(log: list[dict], path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _losses_text(cfg: TrainConfig) -> str:
+    if cfg.pretext:  # only token matching trains in this stage
+        return f"{cfg.token_weight} x token matching only (pretext stage: encoder + cross-attention)"
+    extra = [(cfg.corr_weight, f"voxel correspondence ({cfg.corr_kind})"),
+             (cfg.surface_weight, "surface matching"), (cfg.occupancy_weight, "surface occupancy"),
+             (cfg.token_weight, "token matching")]  # fmt: skip
+    return f"6D rotation + {cfg.ae_weight} x L_ae" + "".join(f" + {w} x {name}" for w, name in extra if w)
+
+
 def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int) -> str:
     """A short model card: data, recipe, steps, wall time, the latest held-out numbers."""
     last_val = next((r for r in reversed(log) if "val" in r), None)
@@ -145,12 +154,7 @@ def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int
         "",
         f"- data: {', '.join(cfg.data)} (held-out: {', '.join(cfg.val_data) or 'none'})",
         f"- steps: {step} of {cfg.steps}, batch {cfg.batch} per process, lr {cfg.lr}, seed {cfg.seed}",
-        f"- losses: 6D rotation + {cfg.ae_weight} x L_ae"
-        + (f" + {cfg.corr_weight} x voxel correspondence ({cfg.corr_kind})" if cfg.corr_weight else "")
-        + (f" + {cfg.surface_weight} x surface matching" if cfg.surface_weight else "")
-        + (f" + {cfg.token_weight} x token matching" if cfg.token_weight else "")
-        + (" (pretext stage: encoder only)" if cfg.pretext else "")
-        + (f" + {cfg.occupancy_weight} x surface occupancy" if cfg.occupancy_weight else "")
+        f"- losses: {_losses_text(cfg)}"
         + (f"; query roll augmentation p={cfg.roll_prob}" if cfg.roll_prob else ""),
         f"- started from: {cfg.init or 'random initialisation'}",
         f"- wall time of this run: {wall / 60:.1f} min",
@@ -272,13 +276,13 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
                 _targets(b, "query", "query_mask").to(device), cfg.ae_weight, mcfg.patch_size,
                 cfg.corr_weight, model.xyz, cfg.corr_kind,
             )  # fmt: skip
+        pts = b["points"].to(device) if use_surface else None
         if cfg.token_weight > 0:
-            pts = b["points"].to(device)
             l_tok, top1 = token_match_loss(o["tokens_src"], o["tokens_tgt"], pts, mcfg.grid)
             loss = loss + cfg.token_weight * l_tok
             logs["token"], logs["token_top1"] = float(l_tok.detach()), float(top1)
         if (cfg.surface_weight > 0 or cfg.occupancy_weight > 0) and "assign_log" in o:
-            l_match, l_occ = surface_loss(o, b["points"].to(device), mcfg.grid, model.xyz)
+            l_match, l_occ = surface_loss(o, pts, mcfg.grid, model.xyz)
             loss = loss + cfg.surface_weight * l_match + cfg.occupancy_weight * l_occ
             logs["surface"], logs["occ"] = float(l_match.detach()), float(l_occ.detach())
         opt.zero_grad(set_to_none=True)
