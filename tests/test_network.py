@@ -106,6 +106,26 @@ def test_loader_reports_missing_and_foreign_keys():
         load_official_state_dict(model, bad)
 
 
+def test_fine_tuning_a_new_head_on_a_trained_encoder():
+    """A regression head on WCV weights: only the head's keys may be absent."""
+    wcv = _tiny(seed=3)
+    reg = _tiny(seed=4, cfg=replace(TINY, head="regression"))
+    head_before = {k: v.clone() for k, v in reg.state_dict().items() if k.startswith("reg_head.")}
+    with pytest.raises(WeightsError, match="missing"):
+        load_official_state_dict(reg, wcv.state_dict())
+    kept = load_official_state_dict(reg, wcv.state_dict(), fresh=("reg_head.",))
+    assert sorted(kept) == sorted(head_before)
+    own = reg.state_dict()
+    for k, v in wcv.state_dict().items():
+        assert torch.equal(own[k], v), k
+    for k, v in head_before.items():
+        assert torch.equal(own[k], v), k
+    # Fresh prefixes never excuse a missing encoder key.
+    sd = {k: v for k, v in wcv.state_dict().items() if "encoder_embed" not in k}
+    with pytest.raises(WeightsError, match="missing"):
+        load_official_state_dict(reg, sd, fresh=("reg_head.",))
+
+
 def _tiny(seed=0, cfg=TINY):
     torch.manual_seed(seed)
     return DVMNet(cfg).eval()

@@ -53,7 +53,10 @@ def test_train_saves_and_resumes(tmp_path, data):
     assert m.cfg.img_size == 64
     s2 = train(TrainConfig(**{**cfg.__dict__, "steps": 6}))
     assert s2["steps"] == 6
-    assert len((run / "log.jsonl").read_text().splitlines()) == 3
+    log2 = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert len(log2) == 3
+    # Wall time accumulates across the resume instead of restarting.
+    assert log2[2]["wall_s"] > log2[1]["wall_s"]
 
 
 def test_train_cli_validates(tmp_path, data):

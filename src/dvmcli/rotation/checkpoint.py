@@ -30,9 +30,13 @@ def _strip(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v for k, v in sd.items() if not _UNUSED.match(k)}
 
 
-def load_official_state_dict(model: DVMNet, obj: dict) -> None:
+def load_official_state_dict(model: DVMNet, obj: dict, fresh: tuple[str, ...] = ()) -> list[str]:
     """Load a released DVMNet checkpoint (``{"state_dict": {"model.*": ...}}``, a
     Lightning .ckpt) or a plain state dict into ``model``, ignoring unused keys.
+
+    ``fresh``: key prefixes the weights may lack (a head added on top of a
+    trained encoder when fine-tuning); those keep their initialisation and are
+    returned. Everything else must be present.
 
     Raises:
         WeightsError: keys the model needs are missing, or shapes differ.
@@ -41,6 +45,8 @@ def load_official_state_dict(model: DVMNet, obj: dict) -> None:
     sd = _strip({k: v for k, v in sd.items() if isinstance(v, torch.Tensor)})
     own = model.state_dict()
     missing = sorted(set(own) - set(sd))
+    kept = [k for k in missing if k.startswith(fresh)] if fresh else []
+    missing = [k for k in missing if k not in kept]
     unexpected = sorted(set(sd) - set(own))
     bad = [k for k in set(own) & set(sd) if own[k].shape != sd[k].shape]
     if missing or bad:
@@ -48,7 +54,8 @@ def load_official_state_dict(model: DVMNet, obj: dict) -> None:
         raise WeightsError(f"weights do not fit the {model.cfg.img_size}px DVMNet config: {detail}")
     if unexpected:
         raise WeightsError(f"weights hold keys this DVMNet config lacks: {unexpected[:3]}")
-    model.load_state_dict({k: v.to(own[k].dtype) for k, v in sd.items()}, strict=True)
+    model.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in sd.items()}}, strict=True)
+    return kept
 
 
 def _infer_config(sd: dict[str, torch.Tensor]) -> DVMNetConfig:

@@ -215,7 +215,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     if cfg.init:
         from dvmcli.rotation.weights import resolve_weights
 
-        load_official_state_dict(model, load_state_dict(resolve_weights(cfg.init).path))
+        # An ablation head (regression) on a trained encoder starts from its initialisation.
+        load_official_state_dict(model, load_state_dict(resolve_weights(cfg.init).path), fresh=("reg_head.",))
     model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if cfg.pretext and cfg.token_weight <= 0:
@@ -250,6 +251,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": asdict(mcfg)}, indent=2))
     model.train()
     t_start = time.perf_counter()
+    # A resumed run's wall time goes on from where its log stopped.
+    wall0 = float(log[-1].get("wall_s", 0.0)) if log else 0.0
     t_log, n_pairs = time.perf_counter(), 0
     acc: dict[str, list[float]] = {}
     while step < cfg.steps:
@@ -304,7 +307,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             dt = time.perf_counter() - t_log
             rec = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
                    "lr": _lr(cfg, step - 1), "pairs_per_s": n_pairs / max(dt, 1e-9),
-                   "wall_s": time.perf_counter() - t_start,
+                   "wall_s": wall0 + time.perf_counter() - t_start,
                    "max_angle_deg": sampler.max_angle_deg}  # fmt: skip
             acc, t_log, n_pairs = {}, time.perf_counter(), 0
             if val is not None and not cfg.pretext and (step % cfg.val_every == 0 or step == cfg.steps):
