@@ -56,6 +56,8 @@ def test_score_counts_failures_and_baseline():
     rep = score(res, gts)
     assert rep["method"]["n"] == 1 and rep["method"]["mean_deg"] == pytest.approx(5)
     assert rep["identity_baseline"]["mean_deg"] == pytest.approx(55)
+    # Beside the method, the identity on the same (answered) pairs only.
+    assert rep["identity_on_scored"]["n"] == 1 and rep["identity_on_scored"]["mean_deg"] == pytest.approx(20)
     assert rep["failures"] == 1 and rep["per_object"]["o"]["n"] == 1
     sym = [{**gts[0], "symmetries": [np.eye(3).tolist()]}]
     assert score(res, sym, "exclude")["excluded_symmetric"] == 1
@@ -138,6 +140,24 @@ def test_eval_cli_on_examples(tmp_path):
     r2 = _eval_examples("--results", tmp_path / "res.jsonl", "-o", tmp_path / "r2.json")
     assert r2.exit_code == 0
     assert json.loads((tmp_path / "r2.json").read_text())["method"] == rep["method"]
+
+
+def test_eval_cli_compares_like_for_like_when_pairs_are_missing(tmp_path):
+    """Ground truth without a result counts as a failure; the table adds the
+    identity on the answered pairs so the comparison is on the same set."""
+    rows = (EXAMPLES / "pairs.jsonl").read_text().splitlines()
+    pairs = tmp_path / "pairs.jsonl"
+    rows0 = json.loads(rows[0])
+    for k in ("ref", "query", "K"):
+        rows0[k] = str(EXAMPLES / rows0[k])
+    pairs.write_text(json.dumps(rows0) + "\n")
+    r = CliRunner().invoke(cli, ["eval", "--pairs", str(pairs), "--gt", str(EXAMPLES / "gt.jsonl"),
+                                 "-o", str(tmp_path / "r.json")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["failures"] == 2 and rep["method"]["n"] == 1
+    assert rep["identity_baseline"]["n"] == 3 and rep["identity_on_scored"]["n"] == 1
+    assert "identity, same pairs" in r.output and "2 failed" in r.output
 
 
 def test_eval_bop_cli(tmp_path):

@@ -107,7 +107,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
     if symmetric not in ("ignore", "exclude", "aware"):
         raise ValueError(f"unknown symmetric mode {symmetric!r}; valid: aware, exclude, ignore")
     by_id = {str(r["id"]): r for r in results}
-    method, identity, tdir, ious, timings = [], [], [], [], []
+    method, identity, identity_scored, tdir, ious, timings = [], [], [], [], [], []
     paired: list[tuple[float, float]] = []  # (true angle, method error) per scored pair
     confs: list[float] = []
     per_obj: dict[str, list[float]] = {}
@@ -134,6 +134,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
             continue
         e = err(r["rotation"]["matrix"])
         method.append(e)
+        identity_scored.append(identity[-1])
         paired.append((rotation_error_deg(R_gt, np.eye(3)), e))
         confs.append(float(r.get("confidence", 0.0)))
         per_obj.setdefault(str(g.get("object", "all")), []).append(e)
@@ -146,6 +147,8 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
     rep = {
         "method": summarise(method),
         "identity_baseline": summarise(identity),
+        # The identity on the pairs the method answered: the like-for-like comparison when some failed.
+        "identity_on_scored": summarise(identity_scored),
         "failures": len(failures),
         "failed_ids": failures[:50],
         "excluded_symmetric": excluded,
