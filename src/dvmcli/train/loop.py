@@ -145,7 +145,7 @@ def _losses_text(cfg: TrainConfig) -> str:
     return f"6D rotation + {cfg.ae_weight} x L_ae" + "".join(f" + {w} x {name}" for w, name in extra if w)
 
 
-def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int) -> str:
+def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int, world: int = 1) -> str:
     """A short model card: data, recipe, steps, wall time, the latest held-out numbers."""
     last_val = next((r for r in reversed(log) if "val" in r), None)
     wall = log[-1]["wall_s"] if log else 0.0
@@ -153,7 +153,8 @@ def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int
         f"# DVMNet `{cfg.model}` trained by `dvm train`",
         "",
         f"- data: {', '.join(cfg.data)} (held-out: {', '.join(cfg.val_data) or 'none'})",
-        f"- steps: {step} of {cfg.steps}, batch {cfg.batch} per process, lr {cfg.lr}, seed {cfg.seed}",
+        f"- steps: {step} of {cfg.steps}, batch {cfg.batch} per process x {world} process(es), "
+        f"lr {cfg.lr}, seed {cfg.seed}",
         f"- losses: {_losses_text(cfg)}"
         + (f"; query roll augmentation p={cfg.roll_prob}" if cfg.roll_prob else ""),
         f"- started from: {cfg.init or 'random initialisation'}",
@@ -326,7 +327,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps or over_time):
             _save_ckpt(ckpt, model, opt, step, sampler, log)
             _plot(log, out / "loss.png")
-            (out / "model_card.md").write_text(_model_card(cfg, mcfg, log, step))
+            (out / "model_card.md").write_text(_model_card(cfg, mcfg, log, step, world))
             save_model(model, out / "model.safetensors", {"steps": str(step)})  # copies to the CPU
         if over_time:
             break
