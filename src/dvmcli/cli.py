@@ -436,10 +436,10 @@ def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, p
     )
     for col in ("method", "mean deg", "median deg", "Acc@15", "Acc@30"):
         t.add_column(col)
-    rows_ = [(label, rep["method"]), ("identity", rep["identity_baseline"])]
+    table_rows = [(label, rep["method"]), ("identity", rep["identity_baseline"])]
     if rep["failures"]:
-        rows_.append(("identity, same pairs", rep["identity_on_scored"]))
-    for lab, m in rows_:
+        table_rows.append(("identity, same pairs", rep["identity_on_scored"]))
+    for lab, m in table_rows:
         if m["n"]:
             t.add_row(
                 lab,
