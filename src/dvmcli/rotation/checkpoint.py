@@ -44,9 +44,9 @@ def load_official_state_dict(model: DVMNet, obj: dict, fresh: tuple[str, ...] = 
     sd = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
     sd = _strip({k: v for k, v in sd.items() if isinstance(v, torch.Tensor)})
     own = model.state_dict()
-    missing = sorted(set(own) - set(sd))
-    kept = [k for k in missing if k.startswith(fresh)] if fresh else []
-    missing = [k for k in missing if k not in kept]
+    absent = sorted(set(own) - set(sd))
+    kept = [k for k in absent if k.startswith(fresh)]  # str.startswith(()) is False
+    missing = [k for k in absent if not k.startswith(fresh)]
     unexpected = sorted(set(sd) - set(own))
     bad = [k for k in set(own) & set(sd) if own[k].shape != sd[k].shape]
     if missing or bad:
