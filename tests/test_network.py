@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import pickle
+import re
 import zlib
 from dataclasses import replace
 from pathlib import Path
@@ -124,6 +125,33 @@ def test_fine_tuning_a_new_head_on_a_trained_encoder():
     sd = {k: v for k, v in wcv.state_dict().items() if "encoder_embed" not in k}
     with pytest.raises(WeightsError, match="missing"):
         load_official_state_dict(reg, sd, fresh=("reg_head.",))
+
+
+def test_growing_a_deeper_model_keeps_the_shallow_function():
+    """Blocks a shallower model lacks start as identities: same outputs, still trainable."""
+    shallow = _tiny(seed=5)
+    deep = _tiny(seed=6, cfg=replace(TINY, enc_depth=3, cross_depth=2, dec_depth=2))
+    with pytest.raises(WeightsError, match="missing"):
+        load_official_state_dict(deep, shallow.state_dict())
+    kept = load_official_state_dict(deep, shallow.state_dict(), grow=True)
+    grown = {re.match(r"(.*blocks\w*\.\d+)\.", k).group(1) for k in kept}
+    assert grown == {"backbone.enc_blocks.1", "backbone.enc_blocks.2", "cross_att_blocks_src.1",
+                     "cross_att_blocks_tgt.1", "dec_blocks.1"}  # fmt: skip
+    ref, q = _inputs()
+    with torch.no_grad():
+        a, b = shallow(ref, q), deep(ref, q)
+    for key in ("rotation", "pred_src", "pred_tgt", "occupancy_src", "voxel_weight"):
+        torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-5)
+    # The grown blocks are not dead: their zeroed output layers get gradients.
+    deep.train()
+    out = deep(ref, q)
+    (out["pred_src"].square().mean() + out["occupancy_src"].square().mean()).backward()
+    assert deep.backbone.enc_blocks[2].mlp.fc2.weight.grad.abs().sum() > 0
+    assert deep.cross_att_blocks_src[1].cross_attn.proj.weight.grad.abs().sum() > 0
+    # Only trailing blocks may be absent: a gap in the middle is still an error.
+    sd = {k: v for k, v in deep.state_dict().items() if not k.startswith("backbone.enc_blocks.1.")}
+    with pytest.raises(WeightsError, match="missing"):
+        load_official_state_dict(_tiny(cfg=replace(TINY, enc_depth=3)), sd, grow=True)
 
 
 def _tiny(seed=0, cfg=TINY):

@@ -64,6 +64,8 @@ def test_train_cli_validates(tmp_path, data):
     assert r.exit_code == 2 and "no training data" in r.stderr
     r = CliRunner().invoke(cli, ["train", "--data", str(data), "--set", "nope=1"])
     assert r.exit_code == 2 and "FIELD=VALUE" in r.stderr
+    r = CliRunner().invoke(cli, ["train", "--data", str(data), "--grow"])
+    assert r.exit_code == 2 and "--grow" in r.stderr and "--init" in r.stderr
     r = CliRunner().invoke(
         cli,
         [

@@ -525,6 +525,8 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--model", default=None, help="Model config name (lite, croco-b).")
 @click.option("--set", "overrides", multiple=True, help="Model config override, e.g. --set head=regression.")
 @click.option("--init", default=None, help="Weights to start from.")
+@click.option("--grow", is_flag=True, default=None,
+              help="--init may be a shallower model: the blocks it lacks start as identities.")  # fmt: skip
 @click.option("--steps", type=click.IntRange(1), default=None)
 @click.option("--batch", type=click.IntRange(1), default=None)
 @click.option("--lr", type=float, default=None)
@@ -547,7 +549,7 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--roll-prob", type=float, default=None, help="Chance of rolling the query crop in-plane.")
 @click.option("--temperature-anneal", nargs=2, type=(float, int), default=None, metavar="START STEPS",
               help="Anneal the assignment temperature from START to the model's over STEPS.")  # fmt: skip
-def train(config_file, data, val_data, out, model, overrides, init, steps, batch, lr, seed, threads,
+def train(config_file, data, val_data, out, model, overrides, init, grow, steps, batch, lr, seed, threads,
           time_limit_s, corr_weight, corr_kind, surface_weight, occupancy_weight, token_weight, pretext,
           curriculum, roll_prob, temperature_anneal) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
@@ -568,8 +570,8 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
         if unknown:
             raise InputError(f"{config_file}: unknown fields {sorted(unknown)}; valid: {sorted(valid)}")
     flags = {"data": tuple(map(str, data)) or None, "val_data": tuple(map(str, val_data)) or None,
-             "out": str(out) if out else None, "model": model, "init": init, "steps": steps, "batch": batch,
-             "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
+             "out": str(out) if out else None, "model": model, "init": init, "grow": grow, "steps": steps,
+             "batch": batch, "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
              "corr_weight": corr_weight, "corr_kind": corr_kind, "roll_prob": roll_prob,
              "surface_weight": surface_weight, "occupancy_weight": occupancy_weight,
              "token_weight": token_weight, "pretext": pretext}  # fmt: skip
@@ -599,6 +601,8 @@ def train(config_file, data, val_data, out, model, overrides, init, steps, batch
         raise InputError(f"unknown corr_kind {cfg.corr_kind!r}; valid: ce, l2")
     if cfg.pretext and cfg.token_weight <= 0:
         raise InputError("--pretext trains on token matching alone: give --token-weight > 0")
+    if cfg.grow and not cfg.init:
+        raise InputError("--grow deepens the model given by --init: give --init WEIGHTS")
     with _progress() as progress:
         task = progress.add_task("training", total=cfg.steps)
 

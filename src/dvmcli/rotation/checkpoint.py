@@ -23,6 +23,10 @@ _UNUSED = re.compile(
 )
 META_KEY = "dvmnet_config"  # safetensors metadata entry holding the config as JSON
 
+# Residual block lists of DVMNet, and the last layer of each residual branch in a block.
+_BLOCK_LISTS = ("backbone.enc_blocks.", "cross_att_blocks_src.", "cross_att_blocks_tgt.", "dec_blocks.")
+_BRANCH_OUTPUTS = ("attn.proj.", "cross_attn.proj.", "mlp.fc2.")
+
 
 def _strip(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     if any(k.startswith("model.") for k in sd):
@@ -30,7 +34,21 @@ def _strip(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v for k, v in sd.items() if not _UNUSED.match(k)}
 
 
-def load_official_state_dict(model: DVMNet, obj: dict, fresh: tuple[str, ...] = ()) -> list[str]:
+def _trailing_blocks(own: dict, sd: dict) -> tuple[str, ...]:
+    """Prefixes (``"dec_blocks.2."``) of the blocks at the end of each block list of
+    the model (keys ``own``) that the weights ``sd`` have none of."""
+    out = []
+    for lst in _BLOCK_LISTS:
+        have = {int(k[len(lst) :].split(".")[0]) for k in sd if k.startswith(lst)}
+        depth = {int(k[len(lst) :].split(".")[0]) for k in own if k.startswith(lst)}
+        start = max(have) + 1 if have else 0
+        out += [f"{lst}{i}." for i in sorted(depth) if i >= start]
+    return tuple(out)
+
+
+def load_official_state_dict(
+    model: DVMNet, obj: dict, fresh: tuple[str, ...] = (), grow: bool = False
+) -> list[str]:
     """Load a released DVMNet checkpoint (``{"state_dict": {"model.*": ...}}``, a
     Lightning .ckpt) or a plain state dict into ``model``, ignoring unused keys.
 
@@ -38,12 +56,19 @@ def load_official_state_dict(model: DVMNet, obj: dict, fresh: tuple[str, ...] = 
     trained encoder when fine-tuning); those keep their initialisation and are
     returned. Everything else must be present.
 
+    ``grow``: the weights may come from a shallower model of the same widths;
+    the blocks they lack at the end of the encoder, cross-attention or decoder
+    start as identities (the last layer of each residual branch zeroed), so the
+    grown model computes what the weights did and training goes on from there.
+
     Raises:
         WeightsError: keys the model needs are missing, or shapes differ.
     """
     sd = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
     sd = _strip({k: v for k, v in sd.items() if isinstance(v, torch.Tensor)})
     own = model.state_dict()
+    grown = _trailing_blocks(own, sd) if grow else ()
+    fresh = tuple(fresh) + grown
     absent = sorted(set(own) - set(sd))
     kept = [k for k in absent if k.startswith(fresh)]  # str.startswith(()) is False
     missing = [k for k in absent if not k.startswith(fresh)]
@@ -55,6 +80,12 @@ def load_official_state_dict(model: DVMNet, obj: dict, fresh: tuple[str, ...] = 
     if unexpected:
         raise WeightsError(f"weights hold keys this DVMNet config lacks: {unexpected[:3]}")
     model.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in sd.items()}}, strict=True)
+    if grown:
+        with torch.no_grad():
+            for name, p in model.named_parameters():
+                pre = next((g for g in grown if name.startswith(g)), None)
+                if pre is not None and name[len(pre) :].startswith(_BRANCH_OUTPUTS):
+                    p.zero_()
     return kept
 
 

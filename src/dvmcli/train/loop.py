@@ -40,6 +40,7 @@ class TrainConfig:
     model: str = "lite"  # name in dvmcli.rotation.network.CONFIGS
     model_overrides: dict = field(default_factory=dict)  # DVMNetConfig fields to change (ablations)
     init: str | None = None  # weights to start from (path or bundled name)
+    grow: bool = False  # init may be a shallower model: the blocks it lacks start as identities
     steps: int = 2000  # optimiser steps (in total, counting resumed ones)
     batch: int = 32  # pairs per step per process
     lr: float = 3e-4  # peak learning rate (AdamW)
@@ -157,7 +158,8 @@ def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int
         f"lr {cfg.lr}, seed {cfg.seed}",
         f"- losses: {_losses_text(cfg)}"
         + (f"; query roll augmentation p={cfg.roll_prob}" if cfg.roll_prob else ""),
-        f"- started from: {cfg.init or 'random initialisation'}",
+        f"- started from: {cfg.init or 'random initialisation'}"
+        + (" (grown: blocks it lacks started as identities)" if cfg.init and cfg.grow else ""),
         f"- wall time of this run: {wall / 60:.1f} min",
         f"- model: {json.dumps(asdict(mcfg))}",
     ]
@@ -217,7 +219,9 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         from dvmcli.rotation.weights import resolve_weights
 
         # An ablation head (regression) on a trained encoder starts from its initialisation.
-        load_official_state_dict(model, load_state_dict(resolve_weights(cfg.init).path), fresh=("reg_head.",))
+        load_official_state_dict(
+            model, load_state_dict(resolve_weights(cfg.init).path), fresh=("reg_head.",), grow=cfg.grow
+        )
     model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if cfg.pretext and cfg.token_weight <= 0:
