@@ -35,8 +35,8 @@ def _strip(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def _trailing_blocks(own: dict, sd: dict) -> tuple[str, ...]:
-    """Prefixes (``"dec_blocks.2."``) of the blocks at the end of each block list of
-    the model (keys ``own``) that the weights ``sd`` have none of."""
+    """Prefixes (``"dec_blocks.2."``) of the model's blocks (keys ``own``) that come
+    after the last block the weights ``sd`` hold, in each block list."""
     out = []
     for lst in _BLOCK_LISTS:
         have = {int(k[len(lst) :].split(".")[0]) for k in sd if k.startswith(lst)}
