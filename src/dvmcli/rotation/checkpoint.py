@@ -37,12 +37,15 @@ def _strip(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 def _trailing_blocks(own: dict, sd: dict) -> tuple[str, ...]:
     """Prefixes (``"dec_blocks.2."``) of the model's blocks (keys ``own``) that come
     after the last block the weights ``sd`` hold, in each block list."""
+
+    def indices(keys, lst: str) -> set[int]:
+        return {int(k[len(lst) :].split(".")[0]) for k in keys if k.startswith(lst)}
+
     out = []
     for lst in _BLOCK_LISTS:
-        have = {int(k[len(lst) :].split(".")[0]) for k in sd if k.startswith(lst)}
-        depth = {int(k[len(lst) :].split(".")[0]) for k in own if k.startswith(lst)}
+        have = indices(sd, lst)
         start = max(have) + 1 if have else 0
-        out += [f"{lst}{i}." for i in sorted(depth) if i >= start]
+        out += [f"{lst}{i}." for i in sorted(indices(own, lst)) if i >= start]
     return tuple(out)
 
 
