@@ -44,7 +44,7 @@ def test_estimate_example_prints_contract_json():
     assert r.exit_code == 0, r.stderr
     d = json.loads(r.stdout)
     validate_result(d)
-    assert d["bbox"]["source"] == "given" and d["model"]["rotation"] == "matching"
+    assert d["bbox"]["source"] == "given" and d["model"]["rotation"] == "fused"
     R = np.array(d["rotation"]["matrix"])
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(d["translation"]["direction"]), 1.0)
@@ -160,7 +160,7 @@ def test_info():
         (["--bbox", "1000,1000,1100,1100"], "outside"),
         (["--ref-bbox", "-100,-100,-50,-50"], "outside"),
         (["--prompt", "  "], "prompt is empty"),
-        (["--rotation", "nope"], "valid names: dvmnet, matching"),
+        (["--rotation", "nope"], "valid names: dvmnet, fused, matching"),
         (["--detector", "nope"], "valid names: full-image, given"),
         (["--rotation", "dvmnet", "--weights", "missing.safetensors"], "not found"),
         (["--ref-depth", "-1"], "positive"),

@@ -17,7 +17,7 @@ import torch
 from dvmcli.errors import WeightsError
 from dvmcli.rotation.checkpoint import load_model, load_official_state_dict, save_model
 from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, dvmnet_loss, normalise_images
-from dvmcli.rotation.weights import load_state_dict, resolve_weights
+from dvmcli.weights import load_state_dict, resolve_weights
 
 from .conftest import shared_or_skip
 

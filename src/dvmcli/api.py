@@ -144,7 +144,9 @@ class Estimator:
             config = replace(config, weights=weights)
         if config.device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError(f"device {config.device!r}: no CUDA device is available here (use --device cpu)")
-        backend = get_rotation_backend(config.rotation, weights=config.weights, device=config.device)
+        backend = get_rotation_backend(
+            config.rotation, weights=config.weights, features=config.features, device=config.device
+        )
         est = cls(config, backend)
         for name in {config.default_detector, config.detector} - {None}:
             est._detector(name)  # fail early on unknown names
@@ -246,6 +248,8 @@ class Estimator:
             "sha256": self.rotation.sha256,
             "detector": detector,
         }
+        if est.source is not None:
+            model["rotation_source"] = est.source
         return PoseResult(
             id=str(id), ref=ref_name, query=q_name, delta_R=dR,
             query_rotation=None if R_r is None else dR @ R_r,

@@ -47,7 +47,16 @@ def estimation_options(f):
             help="Detector backend (default: 'given' with --bbox, else full-image).",
         ),
         click.option(
-            "--rotation", "rotation", default="matching", show_default=True, help="Rotation backend."
+            "--rotation",
+            "rotation",
+            default="fused",
+            show_default=True,
+            help="Rotation backend: fused (matcher, else network), matching, dvmnet.",
+        ),
+        click.option(
+            "--features",
+            default=None,
+            help="Feature extractor of matching backends (xfeat, aliked-n16, disk, sift, ...).",
         ),
         click.option("--device", default="cpu", show_default=True, type=click.Choice(["cpu", "cuda"])),
         click.option(
@@ -61,12 +70,13 @@ def estimation_options(f):
     return f
 
 
-def _estimator(weights, detector, rotation, device, no_timings=False):
+def _estimator(weights, detector, rotation, device, no_timings=False, features=None):
     from dvmcli.api import Estimator
 
     return Estimator.from_pretrained(
-        weights=weights, rotation=rotation, detector=detector, device=device, record_timings=not no_timings
-    )
+        weights=weights, rotation=rotation, detector=detector, device=device, record_timings=not no_timings,
+        features=features,
+    )  # fmt: skip
 
 
 class DvmGroup(click.Group):
@@ -139,13 +149,13 @@ def cli(ctx: click.Context, debug: bool) -> None:
 @click.option("--overlay", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Also write a PNG overlay with the box and axes.")  # fmt: skip
 def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, extra_refs, ref_depth,
-             weights, detector, rotation, device, no_timings, output, overlay) -> None:  # fmt: skip
+             weights, detector, rotation, features, device, no_timings, output, overlay) -> None:  # fmt: skip
     """Estimate the pose of the object in QUERY relative to REF (and further --ref views)."""
     from dvmcli.api import Reference
     from dvmcli.io.pairs import parse_rotation
     from dvmcli.io.results import atomic_write_text, pretty, validate_result
 
-    est = _estimator(weights, detector, rotation, device, no_timings)
+    est = _estimator(weights, detector, rotation, device, no_timings, features)
     if extra_refs:
         if len(ref_rotation) != 1 + len(extra_refs):
             raise click.UsageError(
@@ -245,7 +255,8 @@ def _done_ids(out: Path) -> set[str]:
 @click.option("--ref-depth", type=float, default=None, help="Folder mode: reference depth.")
 @estimation_options
 def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref_bbox,
-          ref_rotation, ref_depth, weights, detector, rotation, device, no_timings) -> None:  # fmt: skip
+          ref_rotation, ref_depth, weights, detector, rotation, features, device,
+          no_timings) -> None:  # fmt: skip
     """Estimate many pairs: a pairs file (--pairs) or REF and a folder of queries."""
     from dvmcli.io.intrinsics import parse_K
     from dvmcli.io.pairs import parse_box, parse_rotation
@@ -269,7 +280,7 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
             "ref_depth": ref_depth,
         }
         items = list(_folder_items(ref, query_dir, common))
-    est = _estimator(weights, detector, rotation, device, no_timings)
+    est = _estimator(weights, detector, rotation, device, no_timings, features)
     done = _done_ids(output) if resume else set()
     if not resume and output.exists():
         output.unlink()
@@ -375,7 +386,7 @@ def viz(result: Path, output: Path | None) -> None:
 @click.option("--name", default=None, help="Label of the method in the report.")
 @estimation_options
 def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, plot, save_results, num_pairs,
-             seed, symmetric, no_boxes, limit, name, weights, detector, rotation, device,
+             seed, symmetric, no_boxes, limit, name, weights, detector, rotation, features, device,
              no_timings) -> None:  # fmt: skip
     """Score the estimator (or given results) against ground truth, beside the identity baseline."""
     from dvmcli.eval.datasets import bop_pairs, load_gt, multiview_pairs
@@ -388,7 +399,7 @@ def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, p
         raise click.UsageError("give exactly one of --pairs (with --gt), --bop, --multiview or --references")
     if references is not None:
         _eval_references(references, max_refs, num_pairs, seed, output, name,
-                         _estimator(weights, detector, rotation, device, no_timings))  # fmt: skip
+                         _estimator(weights, detector, rotation, device, no_timings, features))  # fmt: skip
         return
     if pairs is not None:
         if gt is None:
@@ -414,7 +425,7 @@ def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, p
         res = load_results(results)
         label = name or "results"
     else:
-        est = _estimator(weights, detector, rotation, device, no_timings)
+        est = _estimator(weights, detector, rotation, device, no_timings, features)
         label = name or est.rotation.name
         with _progress() as progress:
             task = progress.add_task(f"eval {label}", total=len(rows))
@@ -630,7 +641,9 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
 )
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @estimation_options
-def bench(runs, threads, model_config, as_json, weights, detector, rotation, device, no_timings) -> None:
+def bench(
+    runs, threads, model_config, as_json, weights, detector, rotation, features, device, no_timings
+) -> None:
     """Time one pair: the rotation backend alone and the whole estimate (bundled duck example)."""
     import statistics
     import time
@@ -664,7 +677,7 @@ def bench(runs, threads, model_config, as_json, weights, detector, rotation, dev
         label = f"DVMNet {model_config} (random weights), network only"
         full = None
     else:
-        est = _estimator(weights, detector, rotation, device)
+        est = _estimator(weights, detector, rotation, device, features=features)
         S = est.rotation.input_size
         rc, rp = crop_square(ref, (114, 44, 237, 172), S)
         qc, qp = crop_square(query, (116, 49, 247, 171), S)
@@ -713,10 +726,14 @@ def info(as_json: bool) -> None:
     import torch
 
     from dvmcli.detect import DETECTORS
+    from dvmcli.features import EXTRACTORS, MATCHERS
+    from dvmcli.features import register_builtin_backends as register_features
+    from dvmcli.features.sources import describe_sources
     from dvmcli.rotation import ROTATIONS, register_builtin_backends
-    from dvmcli.rotation.weights import bundled_weights, sha256_file
+    from dvmcli.weights import bundled_weights, sha256_file
 
     register_builtin_backends()
+    register_features()
 
     data = {
         "dvmcli": __version__,
@@ -727,6 +744,9 @@ def info(as_json: bool) -> None:
         "cuda_available": torch.cuda.is_available(),
         "rotation_backends": ROTATIONS.describe(),
         "detectors": DETECTORS.describe(),
+        "feature_extractors": EXTRACTORS.describe(),
+        "feature_matchers": MATCHERS.describe(),
+        "feature_weights": describe_sources(),
         "weights": {n: {"path": str(p), "sha256": sha256_file(p)} for n, p in bundled_weights().items()},
     }
     if as_json:
@@ -738,13 +758,24 @@ def info(as_json: bool) -> None:
     con = Console()
     for k in ("dvmcli", "python", "torch", "numpy", "opencv", "cuda_available"):
         con.print(f"[bold]{k}[/]: {data[k]}", highlight=False)
-    for title, key in (("rotation backends", "rotation_backends"), ("detectors", "detectors")):
+    for title, key in (
+        ("rotation backends", "rotation_backends"),
+        ("detectors", "detectors"),
+        ("feature extractors", "feature_extractors"),
+        ("feature matchers", "feature_matchers"),
+    ):
         t = Table(title=title)
         t.add_column("name")
         t.add_column("what")
         for n, h in data[key].items():
             t.add_row(n, h)
         con.print(t)
+    t = Table(title="pretrained feature weights (from PyPI wheels)")
+    for col in ("name", "wheel", "file", "sha256", "licence"):
+        t.add_column(col)
+    for n, w in data["feature_weights"].items():
+        t.add_row(n, w["wheel"], w["file"], (w["sha256"] or "not installed")[:16], w["licence"])
+    con.print(t)
     t = Table(title="bundled weights")
     t.add_column("name")
     t.add_column("sha256")

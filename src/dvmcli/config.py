@@ -11,8 +11,9 @@ __all__ = ["EstimatorConfig"]
 class EstimatorConfig:
     """How :class:`dvmcli.api.Estimator` runs; every field has a CLI flag."""
 
-    rotation: str = "matching"  # rotation backend name (dvmcli.rotation.ROTATIONS)
+    rotation: str = "fused"  # rotation backend name (dvmcli.rotation.ROTATIONS)
     weights: str | None = None  # weights path or bundled name for learned rotation backends
+    features: str | None = None  # feature extractor for matching backends (dvmcli.features.EXTRACTORS)
     detector: str | None = None  # detector name; None: "given" with a box, else default_detector
     default_detector: str = "full-image"  # detector used when no box and no --detector is given
     crop_scale: float = 1.15  # square crop side / longer box side (the paper code's factor)

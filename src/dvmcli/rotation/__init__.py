@@ -14,6 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
+from dvmcli.errors import InputError
 from dvmcli.registry import Registry
 
 __all__ = ["ROTATIONS", "RotationBackend", "RotationEstimate", "get_rotation_backend", "load_model"]
@@ -26,6 +27,7 @@ class RotationEstimate:
     delta_R: np.ndarray  # (3,3) float64, reference camera -> query camera
     confidence: float  # in [0, 1]; low means do not trust delta_R
     warnings: tuple[str, ...] = field(default=())  # why the estimate may be poor
+    source: str | None = None  # which method answered, for backends that combine several
 
 
 class RotationBackend(Protocol):
@@ -33,6 +35,7 @@ class RotationBackend(Protocol):
     input_size: int  # side of the square crops it wants, pixels
     weights_name: str | None  # weights it runs with, None for classical methods
     sha256: str | None  # sha256 of the weights file
+    accepts: frozenset[str]  # which of the options "weights", "features" it uses
 
     def __call__(
         self, ref_crop: np.ndarray, query_crop: np.ndarray, K_ref: np.ndarray, K_query: np.ndarray
@@ -42,17 +45,35 @@ class RotationBackend(Protocol):
 ROTATIONS: Registry[RotationBackend] = Registry("rotation")
 
 
-def get_rotation_backend(name: str, **kwargs) -> RotationBackend:
-    """Instantiate the rotation backend ``name`` (ValueError lists the valid names)."""
+def get_rotation_backend(
+    name: str, *, weights: str | None = None, features: str | None = None, **kwargs
+) -> RotationBackend:
+    """Instantiate the rotation backend ``name`` (ValueError lists the valid names).
+
+    Raises:
+        InputError: ``weights`` or ``features`` given to a backend that does not use
+            it (never silently ignored).
+    """
     # Importing here registers the built-in backends without import-time cost
     # for users of the registry alone.
     register_builtin_backends()
-    return ROTATIONS.create(name, **kwargs)
+    factory = ROTATIONS.get(name)
+    accepts = getattr(factory, "accepts", frozenset())
+    for option, value in (("weights", weights), ("features", features)):
+        if value is not None and option not in accepts:
+            users = ", ".join(
+                n for n in ROTATIONS.names() if option in getattr(ROTATIONS.get(n), "accepts", ())
+            )
+            raise InputError(
+                f"--{option} does not apply to the {name!r} rotation backend (it is for: {users})"
+            )
+    opts = {k: v for k, v in (("weights", weights), ("features", features)) if v is not None}
+    return factory(**opts, **kwargs)
 
 
 def register_builtin_backends() -> None:
     """Import the built-in backends so that they register themselves."""
-    from dvmcli.rotation import dvmnet, matching  # noqa: F401
+    from dvmcli.rotation import dvmnet, fused, matching  # noqa: F401
 
 
 def load_model(path_or_name, config=None, device: str = "cpu"):

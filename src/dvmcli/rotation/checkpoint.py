@@ -11,7 +11,7 @@ import torch
 
 from dvmcli.errors import WeightsError
 from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, config_from_dict
-from dvmcli.rotation.weights import load_state_dict, resolve_weights
+from dvmcli.weights import load_state_dict, resolve_weights
 
 __all__ = ["load_model", "load_official_state_dict", "save_model"]
 

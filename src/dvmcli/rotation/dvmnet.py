@@ -14,7 +14,7 @@ from dvmcli.rotation.network import normalise_images
 
 __all__ = ["DEFAULT_WEIGHTS", "DVMNetRotation", "network_confidence"]
 
-DEFAULT_WEIGHTS = "dvmnet-lite"  # bundled name of the shipped CPU model
+DEFAULT_WEIGHTS = "dvmnet-lite-wip"  # bundled name of the shipped CPU model
 
 
 def network_confidence(out: dict, i: int = 0) -> float:
@@ -36,6 +36,7 @@ class DVMNetRotation:
     """DVMNet++ deep voxel matching (weights: bundled 'dvmnet-lite' or a path)."""
 
     name = "dvmnet"
+    accepts = frozenset({"weights"})
 
     def __init__(self, weights: str | None = None, device: str = "cpu", **_: object) -> None:
         self.model = load_model(weights or DEFAULT_WEIGHTS, device=device)

@@ -1,84 +1,108 @@
-"""Classical baseline: local features, essential matrix with RANSAC (OpenCV)."""
+"""The `matching` rotation backend: local features, a matcher and a robust two-view solver.
+
+Features come from :mod:`dvmcli.features` (``xfeat`` + LighterGlue by
+default; ``sift`` is the classical baseline); the rotation from
+:func:`dvmcli.rotation.two_view.solve_rotation` (essential matrix or pure
+rotation). The confidence is a logistic function of the inlier count and
+share, fitted where the errors are known (:data:`CONFIDENCE_FIT`).
+"""
 
 from __future__ import annotations
 
-import cv2
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 from dvmcli.rotation import ROTATIONS, RotationEstimate
+from dvmcli.rotation.two_view import solve_rotation
 
-__all__ = ["FeatureMatching"]
+__all__ = ["CONFIDENCE_FIT", "DEFAULT_FEATURES", "FeatureMatching", "MatchStats", "matching_confidence"]
 
-MIN_INLIERS = 8  # below this the essential matrix is not determined
+DEFAULT_FEATURES = "xfeat"
+# Crop side per extractor: learned features see small objects better upsampled;
+# SIFT keeps the classical baseline's 384.
+_INPUT_SIZE = {"sift": 384}
+DEFAULT_INPUT_SIZE = 512
+DEFAULT_MAX_KEYPOINTS = 1024  # LighterGlue's cost grows ~quadratically with it; 1024 keeps ~100 ms a pair
+
+# P(error < 15 deg) = sigmoid(a * log(1 + inliers) + b * inlier_share + c): a logistic
+# regression on the synth validation split (1,000 pairs of train-split objects at 128
+# and 256 px, 22 of them matched within 15 deg; `scripts/calibrate_matching.py`).
+# At 0.5 it kept 5 pairs, 4 of them within 15 deg.
+CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
+
+
+@dataclass(frozen=True)
+class MatchStats:
+    """What the matcher and solver saw for one pair (for calibration and reports)."""
+
+    keypoints: tuple[int, int]  # keypoints in the reference and query crops
+    matches: int  # tentative matches
+    inliers: int  # inliers of the chosen model
+    model: str  # "essential", "rotation" or "none"
+
+
+def matching_confidence(inliers: int, matches: int, fit: dict | None = None) -> float:
+    """Calibrated P(error < 15 deg) from the inlier count and share, in [0, 1]."""
+    fit = fit or CONFIDENCE_FIT
+    if inliers <= 0 or matches <= 0:
+        return 0.0
+    z = fit["a"] * math.log1p(inliers) + fit["b"] * (inliers / matches) + fit["c"]
+    return 1.0 / (1.0 + math.exp(-z))
 
 
 @ROTATIONS.register("matching")
 class FeatureMatching:
-    """SIFT (or ORB) matches on the two crops, essential matrix + RANSAC, recoverPose."""
+    """Local features + matcher (default xfeat + LighterGlue), essential matrix or pure rotation."""
 
     name = "matching"
-    weights_name = None
-    sha256 = None
+    accepts = frozenset({"features"})
 
     def __init__(
         self,
-        features: str = "sift",
-        input_size: int = 384,
-        ratio: float = 0.8,
-        ransac_px: float = 1.5,
+        features: str | None = None,
+        matcher: str | None = None,
+        input_size: int | None = None,
+        max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
+        solver: str = "poselib",
+        threshold_px: float = 1.0,
         seed: int = 0,
         **_: object,
     ) -> None:
-        if features not in ("sift", "orb"):
-            raise ValueError(f"unknown features {features!r}; valid names: orb, sift")
-        self.features = features
-        self.input_size = input_size  # crop side, pixels
-        self.ratio = ratio  # Lowe's ratio test threshold
-        self.ransac_px = ransac_px  # RANSAC inlier threshold, crop pixels
-        self.seed = seed  # OpenCV's RNG seed, so results are reproducible
+        from dvmcli.features import default_matcher, get_extractor, get_matcher
+        from dvmcli.features.sources import sha256
 
-    def _detect(self, gray: np.ndarray):
-        if self.features == "sift":
-            # A low contrast threshold: object crops are small and often weakly textured.
-            det = cv2.SIFT_create(nfeatures=2000, contrastThreshold=0.01)
-        else:
-            det = cv2.ORB_create(nfeatures=3000)
-        return det.detectAndCompute(gray, None)
+        self.features = features or DEFAULT_FEATURES
+        self.extractor = get_extractor(self.features, max_keypoints=max_keypoints)
+        self.matcher_name = matcher or default_matcher(self.features)
+        self.matcher = get_matcher(self.matcher_name, self.features)
+        self.input_size = int(
+            input_size or _INPUT_SIZE.get(self.features, DEFAULT_INPUT_SIZE)
+        )  # crop side, px
+        self.solver = solver  # "poselib" or "opencv"
+        self.threshold_px = float(threshold_px)  # inlier threshold, crop pixels
+        self.seed = int(seed)  # RANSAC seed, so results are reproducible
+        files = (*self.extractor.sources, *self.matcher.sources)
+        self.weights_name = "+".join(files) if files else None
+        shas = [s for s in (sha256(f) for f in files) if s]
+        self.sha256 = shas[0] if len(shas) == 1 else ("+".join(s[:16] for s in shas) or None)
+        self.last_stats: MatchStats | None = None  # of the latest call, for calibration scripts
 
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
         identity = np.eye(3)
-        g1 = cv2.cvtColor(ref_crop, cv2.COLOR_RGB2GRAY)
-        g2 = cv2.cvtColor(query_crop, cv2.COLOR_RGB2GRAY)
-        k1, d1 = self._detect(g1)
-        k2, d2 = self._detect(g2)
-        if d1 is None or d2 is None or len(k1) < MIN_INLIERS or len(k2) < MIN_INLIERS:
-            return RotationEstimate(identity, 0.0, ("too few features to match; rotation unknown",))
-        norm = cv2.NORM_L2 if self.features == "sift" else cv2.NORM_HAMMING
-        knn = cv2.BFMatcher(norm).knnMatch(d1, d2, k=2)
-        good = [m[0] for m in knn if len(m) == 2 and m[0].distance < self.ratio * m[1].distance]
-        if len(good) < MIN_INLIERS:
-            return RotationEstimate(identity, 0.0, (f"only {len(good)} feature matches; rotation unknown",))
-        p1 = np.float64([k1[m.queryIdx].pt for m in good]) + 0.5  # OpenCV centres -> corner origin
-        p2 = np.float64([k2[m.trainIdx].pt for m in good]) + 0.5
-        # Normalised coordinates let the two crops have different intrinsics.
-        n1 = cv2.undistortPoints(p1[:, None], K_ref, None)[:, 0]
-        n2 = cv2.undistortPoints(p2[:, None], K_query, None)[:, 0]
-        f = 0.5 * (K_ref[0, 0] + K_query[0, 0])
-        cv2.setRNGSeed(self.seed)
-        try:
-            E, mask = cv2.findEssentialMat(
-                n1, n2, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=self.ransac_px / f
-            )
-            if E is None or E.shape != (3, 3) or mask is None:
-                raise cv2.error("no essential matrix")
-            n_in, R, _, _ = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.copy())
-        except cv2.error:
-            # Degenerate configurations (planar, tiny motion) make the solver fail.
-            return RotationEstimate(identity, 0.0, ("essential matrix estimation failed; rotation unknown",))
-        inliers = int(mask.sum())
-        if inliers < MIN_INLIERS or not np.all(np.isfinite(R)):
-            return RotationEstimate(identity, 0.0, (f"only {inliers} RANSAC inliers; rotation unknown",))
-        # Inlier share times a saturating count: 100 consistent matches is plenty.
-        conf = float(np.clip(inliers / len(good), 0, 1) * min(1.0, n_in / 100.0))
-        warns = ("few RANSAC inliers; rotation unreliable",) if n_in < 20 else ()
-        return RotationEstimate(np.asarray(R, dtype=np.float64), conf, warns)
+        f0, f1 = self.extractor(ref_crop), self.extractor(query_crop)
+        m = self.matcher(f0, f1)
+        sol = None
+        if len(m) >= 8:
+            p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
+            sol = solve_rotation(p0, p1, K_ref, K_query, self.solver, self.threshold_px, self.seed)
+        kp = (len(f0), len(f1))
+        if sol is None or not np.all(np.isfinite(sol.R)):
+            self.last_stats = MatchStats(kp, len(m), 0, "none")
+            why = f"only {len(m)} feature matches" if len(m) < 8 else "no consistent two-view geometry"
+            return RotationEstimate(identity, 0.0, (f"{why}; rotation unknown",))
+        self.last_stats = MatchStats(kp, len(m), sol.n_inliers, sol.model)
+        conf = matching_confidence(sol.n_inliers, len(m))
+        warns = ("few consistent matches; rotation unreliable",) if conf < 0.3 else ()
+        return RotationEstimate(sol.R, conf, warns)

@@ -24,8 +24,8 @@ from dvmcli.rotation.network import (
     surface_loss,
     token_match_loss,
 )
-from dvmcli.rotation.weights import load_state_dict
 from dvmcli.train.data import PairSampler, ViewSet
+from dvmcli.weights import load_state_dict
 
 __all__ = ["TrainConfig", "evaluate_sampler", "train"]
 
@@ -216,7 +216,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     out.mkdir(parents=True, exist_ok=True)
     model = DVMNet(mcfg)
     if cfg.init:
-        from dvmcli.rotation.weights import resolve_weights
+        from dvmcli.weights import resolve_weights
 
         # An ablation head (regression) on a trained encoder starts from its initialisation.
         load_official_state_dict(

@@ -34,7 +34,7 @@ def weights_dirs() -> list[Path]:
     dirs = []
     if os.environ.get("DVM_WEIGHTS_DIR"):
         dirs.append(Path(os.environ["DVM_WEIGHTS_DIR"]))
-    dirs.append(Path(__file__).resolve().parents[3] / "weights")
+    dirs.append(Path(__file__).resolve().parents[2] / "weights")
     return [d for d in dirs if d.is_dir()]
 
 
@@ -71,11 +71,12 @@ def resolve_weights(name_or_path: str | os.PathLike) -> ResolvedWeights:
     raise WeightsError(f"unknown weights {str(name_or_path)!r}: not a file, and not a bundled name ({known})")
 
 
-def load_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+def load_state_dict(path: str | os.PathLike, entry: str | None = None) -> dict[str, torch.Tensor]:
     """Tensors from a weights file, on the CPU, never running code from it.
 
-    Lightning checkpoints (``{"state_dict": ...}``) are unwrapped; other
-    non-tensor entries are dropped.
+    Lightning checkpoints (``{"state_dict": ...}``) are unwrapped, as is the
+    nested dict under ``entry`` when one is named (e.g. DISK's ``"extractor"``);
+    other non-tensor entries are dropped.
     """
     p = Path(path)
     if not p.is_file():
@@ -100,7 +101,11 @@ def load_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
                 f"(only tensors are accepted; convert it to safetensors)"
             ) from None
         raise WeightsError(f"cannot read weights {p}: {msg}") from None
-    if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
+    if entry is not None:
+        if not (isinstance(obj, dict) and isinstance(obj.get(entry), dict)):
+            raise WeightsError(f"{p}: no state dict under {entry!r}")
+        obj = obj[entry]
+    elif isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict):
         raise WeightsError(f"{p}: expected a state dict, got {type(obj).__name__}")

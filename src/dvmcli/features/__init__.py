@@ -1,0 +1,139 @@
+"""Local image features and their matchers: the stage that rotation and detection build on.
+
+An extractor is called as ``extractor(image)`` with ``image`` ``(H, W, 3)``
+uint8 RGB and returns :class:`Features`; ``extractor.dense(image)`` returns a
+:class:`DenseFeatures` descriptor map. A matcher is called as
+``matcher(f0, f1)`` and returns :class:`Matches`. Keypoints are ``(x, y)``
+pixels with the origin at the top-left corner of the top-left pixel (the
+contract's convention; kornia's pixel centres are at integer coordinates, so
+the backends add 0.5).
+
+Backends are named in two registries, :data:`EXTRACTORS` and
+:data:`MATCHERS`; pretrained weights come from PyPI wheels
+(:mod:`dvmcli.features.sources`). This package imports neither
+``dvmcli.rotation`` nor ``dvmcli.detect``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from dvmcli.registry import Registry
+
+__all__ = [
+    "EXTRACTORS",
+    "MATCHERS",
+    "DenseFeatures",
+    "Extractor",
+    "Features",
+    "Matcher",
+    "Matches",
+    "default_matcher",
+    "get_extractor",
+    "get_matcher",
+    "register_builtin_backends",
+]
+
+
+@dataclass(frozen=True)
+class Features:
+    """Sparse keypoints of one image."""
+
+    keypoints: np.ndarray  # (N, 2) float64 (x, y) pixels, origin at the top-left pixel corner
+    descriptors: torch.Tensor  # (N, D) float32, L2-normalised (SIFT: RootSIFT, also unit norm)
+    scores: np.ndarray  # (N,) float32 detector scores, higher is better
+    image_size: tuple[int, int]  # (W, H) of the image the keypoints live in, pixels
+    extractor: str  # registry name of the extractor that made them
+    scales: np.ndarray | None = None  # (N,) keypoint scale in pixels, where the extractor has one
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+@dataclass(frozen=True)
+class DenseFeatures:
+    """A dense descriptor map of one image."""
+
+    descriptors: torch.Tensor  # (D, h, w) float32, unit norm along D
+    stride: float  # image pixels per map cell; cell (j, i) covers [i*stride, (i+1)*stride) in x
+    image_size: tuple[int, int]  # (W, H) of the image, pixels
+    extractor: str  # registry name
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Correspondences between two :class:`Features`."""
+
+    idx0: np.ndarray  # (M,) int64 indices into the first image's keypoints
+    idx1: np.ndarray  # (M,) int64 indices into the second image's keypoints
+    scores: np.ndarray  # (M,) float32 match confidence in [0, 1]
+    matcher: str  # registry name
+
+    def __len__(self) -> int:
+        return int(self.idx0.shape[0])
+
+
+class Extractor(Protocol):
+    name: str  # registry name
+    descriptor_dim: int  # D
+    sources: tuple[str, ...]  # names of the weight files it loads (sources.WEIGHT_FILES keys)
+
+    def __call__(self, image: np.ndarray) -> Features: ...
+
+    def dense(self, image: np.ndarray) -> DenseFeatures: ...
+
+
+class Matcher(Protocol):
+    name: str  # registry name
+    sources: tuple[str, ...]
+
+    def __call__(self, f0: Features, f1: Features) -> Matches: ...
+
+
+EXTRACTORS: Registry[Extractor] = Registry("feature extractor")
+MATCHERS: Registry[Matcher] = Registry("feature matcher")
+
+# The matcher each extractor is paired with when none is named: the LightGlue
+# weights that were trained on that extractor's descriptors, else mutual NN.
+_DEFAULT_MATCHER = {
+    "xfeat": "lighterglue",
+    "aliked-n16": "lightglue",
+    "aliked-n16rot": "mnn",
+    "aliked-t16": "mnn",
+    "disk": "lightglue",
+    "sift": "mnn",
+}
+
+
+def register_builtin_backends() -> None:
+    """Import the built-in backends so that they register themselves."""
+    from dvmcli.features import extractors, matchers  # noqa: F401
+
+
+def get_extractor(name: str, **kwargs) -> Extractor:
+    """Build the extractor ``name`` (ValueError lists the valid names)."""
+    register_builtin_backends()
+    return EXTRACTORS.create(name, **kwargs)
+
+
+def default_matcher(extractor: str) -> str:
+    """The matcher used with ``extractor`` when none is named."""
+    register_builtin_backends()
+    EXTRACTORS.get(extractor)  # ValueError for unknown names
+    return _DEFAULT_MATCHER.get(extractor, "mnn")
+
+
+def get_matcher(name: str, extractor: str, **kwargs) -> Matcher:
+    """Build matcher ``name`` for descriptors of ``extractor``.
+
+    Raises:
+        ValueError: an unknown name, or a matcher whose weights were trained on
+            another extractor's descriptors (the message names the valid pairs).
+    """
+    register_builtin_backends()
+    factory = MATCHERS.get(name)
+    return factory(extractor=extractor, **kwargs)
