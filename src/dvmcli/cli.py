@@ -7,17 +7,13 @@ are still written); 2 bad usage or bad input. Errors are one line on stderr.
 from __future__ import annotations
 
 import json
-import re
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import click
 
 from dvmcli import __version__
 from dvmcli.errors import DvmError, InputError
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
 def _console():
@@ -191,52 +187,6 @@ def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, extra_r
 
 
 # ------------------------------------------------------------------- batch
-def _safe_name(pid: str) -> str:
-    """A file name from an id that cannot leave its folder."""
-    s = re.sub(r"[^A-Za-z0-9._-]+", "_", pid).strip("._") or "item"
-    return s[:120]
-
-
-def _folder_items(ref: Path, qdir: Path, common: dict) -> Iterator[tuple[str, dict | InputError]]:
-    files = sorted(p for p in qdir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {qdir}")
-    for p in files:
-        yield str(p.relative_to(qdir).with_suffix("")), {"ref": ref, "query": p, **common}
-
-
-def _pairs_items(pairs: Path) -> Iterator[tuple[str, dict | InputError]]:
-    from dvmcli.io.pairs import read_pairs
-
-    for lineno, spec, raw_id in read_pairs(pairs):
-        if isinstance(spec, InputError):
-            yield raw_id or f"line-{lineno}", spec
-            continue
-        yield spec.id, {
-            "ref": spec.ref, "query": spec.query, "prompt": spec.prompt, "K": spec.K,
-            "K_ref": spec.K_ref, "bbox": spec.bbox, "ref_bbox": spec.ref_bbox,
-            "ref_rotation": spec.ref_rotation, "ref_depth": spec.ref_depth,
-        }  # fmt: skip
-
-
-def _done_ids(out: Path) -> set[str]:
-    """Ids already in an output file; a torn last line is cut off first."""
-    if not out.exists():
-        return set()
-    data = out.read_bytes()
-    cut = data.rfind(b"\n") + 1
-    if cut < len(data):
-        with open(out, "r+b") as fh:
-            fh.truncate(cut)
-    ids = set()
-    for line in data[:cut].decode("utf-8", errors="replace").splitlines():
-        try:
-            ids.add(str(json.loads(line)["id"]))
-        except (json.JSONDecodeError, KeyError, TypeError):
-            continue
-    return ids
-
-
 @cli.command()
 @click.argument("ref", required=False, type=click.Path(path_type=Path, dir_okay=False))
 @click.argument("query_dir", required=False, type=click.Path(path_type=Path, file_okay=False))
@@ -253,19 +203,38 @@ def _done_ids(out: Path) -> set[str]:
 @click.option("--ref-bbox", default=None, help="Folder mode: reference box.")
 @click.option("--ref-rotation", default=None, help="Folder mode: JSON file with R_r.")
 @click.option("--ref-depth", type=float, default=None, help="Folder mode: reference depth.")
+@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: this process; ray: a pool of Ray actors (the [ray] extra).")  # fmt: skip
+@click.option("--address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else local).")
+@click.option("--actors", type=click.IntRange(1), default=2, show_default=True, help="Ray actors.")
+@click.option("--shard", default=None, metavar="K/N",
+              help="Only shard K of N of the ids (by a hash); N runs cover every id once.")  # fmt: skip
+@click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
+              help="torch threads of the local engine (0: default); Ray actors use 1 each.")  # fmt: skip
 @estimation_options
 def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref_bbox,
-          ref_rotation, ref_depth, weights, detector, rotation, features, device,
-          no_timings) -> None:  # fmt: skip
+          ref_rotation, ref_depth, engine, address, actors, shard, threads, weights, detector, rotation,
+          features, device, no_timings) -> None:  # fmt: skip
     """Estimate many pairs: a pairs file (--pairs) or REF and a folder of queries."""
+    from dvmcli.batch import (
+        ResultsWriter,
+        done_ids,
+        folder_items,
+        pairs_items,
+        parse_shard,
+        pending_items,
+        run_local,
+        shard_items,
+    )  # fmt: skip
     from dvmcli.io.intrinsics import parse_K
     from dvmcli.io.pairs import parse_box, parse_rotation
-    from dvmcli.io.results import append_jsonl, validate_result
 
     if (pairs is None) == (ref is None or query_dir is None):
         raise click.UsageError("give either --pairs PAIRS.jsonl or REF QUERY_DIR (not both)")
+    if engine == "local" and (address is not None):
+        raise click.UsageError("--address needs --engine ray")
     if pairs is not None:
-        items = list(_pairs_items(pairs))
+        items = list(pairs_items(pairs))
     else:
         if not ref.is_file():
             raise InputError(f"reference image not found: {ref}")
@@ -279,48 +248,71 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
             "ref_rotation": parse_rotation(ref_rotation) if ref_rotation else None,
             "ref_depth": ref_depth,
         }
-        items = list(_folder_items(ref, query_dir, common))
-    est = _estimator(weights, detector, rotation, device, no_timings, features)
-    done = _done_ids(output) if resume else set()
+        items = list(folder_items(ref, query_dir, common))
+    if shard is not None:
+        items = shard_items(items, *parse_shard(shard))
+    if engine == "local":
+        import torch
+
+        if threads:
+            torch.set_num_threads(threads)
+        est = _estimator(weights, detector, rotation, device, no_timings, features)
+    else:
+        from dvmcli.config import EstimatorConfig
+
+        # Built here first so that bad options fail before any worker starts.
+        cfg = EstimatorConfig(rotation=rotation, weights=weights, features=features, detector=detector,
+                              device=device, record_timings=not no_timings)  # fmt: skip
+        _estimator(weights, detector, rotation, device, no_timings, features)
+    done = done_ids(output) if resume else set()
     if not resume and output.exists():
         output.unlink()
     output.parent.mkdir(parents=True, exist_ok=True)
-    seen: set[str] = set(done)
-    n_fail = n_ok = n_skip = 0
+    todo = pending_items(items, done)
     console = _console()
-    with open(output, "a", encoding="utf-8") as fh, _progress() as progress:
-        task = progress.add_task("pairs", total=len(items))
-        for pid, item in items:
-            if pid in done:
-                n_skip += 1
-                progress.advance(task)
-                continue
-            base = {"id": pid, "ref": None, "query": None}
-            if isinstance(item, dict):
-                base.update(ref=str(item["ref"]), query=str(item["query"]))
-            try:
-                if pid in seen:
-                    raise InputError(f"duplicate id {pid!r}")
-                seen.add(pid)
-                if isinstance(item, InputError):
-                    raise item
-                res = est(id=pid, **item).to_dict()
-                validate_result(res)
-                append_jsonl(fh, res)
-                n_ok += 1
-                if overlays is not None:
-                    from dvmcli.viz import render_result, save_png
 
-                    save_png(overlays / f"{_safe_name(pid)}.png", render_result(res))
-            except Exception as exc:  # one bad item must not stop the batch
-                n_fail += 1
-                msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                append_jsonl(fh, {**base, "error": msg})
-                console.print(f"[red]failed[/] {pid}: {msg}", highlight=False, markup=True)
-            progress.advance(task)
-    console.print(f"{n_ok} ok, {n_fail} failed, {n_skip} skipped (already done) -> {output}")
-    if n_fail:
+    def failed(pid: str, msg: str) -> None:
+        console.print(f"[red]failed[/] {pid}: {msg}", highlight=False, markup=True)
+
+    with open(output, "a", encoding="utf-8") as fh, _progress() as progress:
+        task = progress.add_task(f"pairs ({engine})", total=len(todo))
+        writer = ResultsWriter(fh, done, overlays, failed)
+        advance = lambda: progress.advance(task)  # noqa: E731
+        if engine == "local":
+            run_local(est, todo, writer, advance)
+        else:
+            from dvmcli.batch.ray_engine import run_ray
+
+            run_ray(cfg, todo, writer, advance, actors=actors, address=address)
+    n_skip = len(items) - len(todo)
+    console.print(f"{writer.n_ok} ok, {writer.n_fail} failed, {n_skip} skipped (already done) -> {output}")
+    if writer.n_fail:
         click.get_current_context().exit(1)
+
+
+# ------------------------------------------------------------------- merge
+@cli.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path, dir_okay=False))
+@click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="The joined results file.")  # fmt: skip
+@click.option("--pairs", type=click.Path(path_type=Path, dir_okay=False, exists=True), default=None,
+              help="Check that every id of this pairs file is in the result exactly once.")  # fmt: skip
+def merge(inputs, output, pairs) -> None:
+    """Join the outputs of `dvm batch --shard K/N` runs: every id once."""
+    from dvmcli.batch import merge_results, pairs_items
+
+    counts = merge_results(list(inputs), output)
+    msg = (f"{counts['ids']} ids ({counts['errors']} errors), {counts['duplicates']} duplicates dropped, "
+           f"{counts['torn']} torn lines dropped -> {output}")  # fmt: skip
+    _console().print(msg)
+    if pairs is not None:
+        from dvmcli.batch import done_ids
+
+        want = {pid for pid, _ in pairs_items(pairs)}
+        missing = sorted(want - done_ids(output))
+        if missing:
+            raise InputError(f"{len(missing)} ids of {pairs} are missing, e.g. {missing[:3]}")
+        _console().print(f"all {len(want)} ids of {pairs} present once")
 
 
 # --------------------------------------------------------------------- viz
@@ -330,6 +322,7 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
               help="PNG (one result) or folder (several). Default: beside RESULT.")  # fmt: skip
 def viz(result: Path, output: Path | None) -> None:
     """Draw overlays (box, axes, reference) from a result .json or .jsonl."""
+    from dvmcli.batch import safe_name
     from dvmcli.io.results import load_results
     from dvmcli.viz import render_result, save_png
 
@@ -347,7 +340,7 @@ def viz(result: Path, output: Path | None) -> None:
         raise InputError(f"{len(results)} results: give a folder, not a PNG file, with -o")
     n = 0
     for r in results:
-        save_png(folder / f"{_safe_name(str(r['id']))}.png", render_result(r, base))
+        save_png(folder / f"{safe_name(str(r['id']))}.png", render_result(r, base))
         n += 1
     _console().print(f"wrote {n} overlays to {folder}")
 
@@ -640,11 +633,19 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
     "--config", "model_config", default=None, help="Time a randomly initialised DVMNet config instead."
 )
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@click.option("--engine", type=click.Choice(["pair", "ray"]), default="pair", show_default=True,
+              help="pair: time one pair; ray: batch pairs/s locally and on 1 and 2 Ray actors.")  # fmt: skip
+@click.option("--pairs", "n_pairs", type=click.IntRange(1), default=240, show_default=True,
+              help="--engine ray: pairs to run (the bundled examples, cycled).")  # fmt: skip
 @estimation_options
 def bench(
-    runs, threads, model_config, as_json, weights, detector, rotation, features, device, no_timings
+    runs, threads, model_config, as_json, engine, n_pairs, weights, detector, rotation, features, device,
+    no_timings,
 ) -> None:
-    """Time one pair: the rotation backend alone and the whole estimate (bundled duck example)."""
+    """Time one pair: the rotation backend alone and the whole estimate (bundled duck example).
+
+    With --engine ray: pairs/s of the local engine and of 1 and 2 Ray actors, start-up included.
+    """
     import statistics
     import time
 
@@ -654,6 +655,21 @@ def bench(
     from dvmcli.crop import crop_square
     from dvmcli.io.images import load_image
 
+    if engine == "ray":
+        from dvmcli.batch import bench_engines, example_items
+        from dvmcli.config import EstimatorConfig
+
+        _estimator(weights, detector, rotation, device, no_timings, features)  # bad options fail here
+        cfg = EstimatorConfig(rotation=rotation, weights=weights, features=features, detector=detector,
+                              device=device)  # fmt: skip
+        rows = bench_engines(cfg, example_items(n_pairs))
+        if as_json:
+            click.echo(json.dumps(rows, indent=2))
+            return
+        for r in rows:
+            click.echo(f"{r['engine']:5s} actors={r['actors']} {r['pairs']} pairs in {r['wall_s']:.1f} s: "
+                       f"{r['pairs_per_s']:.2f} pairs/s ({r['ratio_to_local']:.2f}x local)")  # fmt: skip
+        return
     if threads:
         torch.set_num_threads(threads)
     example = Path(__file__).resolve().parents[2] / "examples" / "duck"

@@ -1,13 +1,15 @@
-"""The `fused` rotation backend, the default: the learned matcher where its inliers
-say it is reliable, the voxel network where it is not and the network sees a
-large rotation, the identity otherwise.
+"""The `fused` rotation backend, the default: the learned matcher where its calibrated
+confidence says it is reliable; otherwise the voxel network where it sees a large
+rotation (when that branch is on), else the identity with confidence 0.
 
 Why this order: the matcher (xfeat + LighterGlue, two-view geometry) is exact
 when it holds (median errors of a few degrees on real photos) and its inlier
-count says when it holds; the bundled network is coarse, worse than the
-identity on near views but far better on distant ones (it tells near from
-far). The thresholds of :class:`FusionConfig` were chosen on the synth
-validation split (``scripts/calibrate_fusion.py``; README "Fused default").
+count says when it holds. The bundled network is coarse: worse than the
+identity on near views, better on distant ones. On the synth validation split
+no gate on the network's angle (60-170 deg, with or without its confidence)
+kept it from being worse than the identity on pairs 30-60 deg apart, so the
+network branch is off by default (``network_min_angle_deg=None``) until
+weights that pass that check are bundled; the fallback is then the identity.
 
 Frames as every backend: ``delta_R`` maps reference-camera coordinates to
 query-camera coordinates.
@@ -31,7 +33,7 @@ class FusionConfig:
     """When each source answers (chosen on the synth validation split)."""
 
     matcher_confidence: float = 0.5  # the matcher answers at or above this calibrated confidence
-    network_min_angle_deg: float | None = 100.0  # below it the network's answer is worse than the identity; None: off
+    network_min_angle_deg: float | None = None  # the network answers at or above this angle; None: off
     network_confidence_scale: float = 0.5  # the network's confidence is scaled by this (it is coarse)
 
 
@@ -61,10 +63,12 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
 
 @ROTATIONS.register("fused")
 class FusedRotation:
-    """Default: learned matching where reliable, else the voxel network on large rotations, else identity."""
+    """Default: learned matching where reliable, else the identity (network branch off until it helps)."""
 
     name = "fused"
-    accepts = frozenset({"weights", "features"})
+    # "weights" is not taken from the command line: the network branch is off by default,
+    # so weights would be silently unused (API users pass fusion= and weights= together).
+    accepts = frozenset({"features"})
 
     def __init__(
         self,
@@ -78,11 +82,14 @@ class FusedRotation:
         from dvmcli.rotation.matching import FeatureMatching
 
         self.matcher = FeatureMatching(features=features)
-        self.network = DVMNetRotation(weights=weights, device=device)
         self.fusion = fusion or FusionConfig()
+        self.network = None
         self.input_size = self.matcher.input_size  # the network's crop is resized from this one
-        self.weights_name = f"{self.network.weights_name}+{self.matcher.weights_name}"
-        self.sha256 = self.network.sha256  # of the learned network; the matcher's are in `dvm info`
+        self.weights_name, self.sha256 = self.matcher.weights_name, self.matcher.sha256
+        if self.fusion.network_min_angle_deg is not None:
+            self.network = DVMNetRotation(weights=weights, device=device)
+            self.weights_name = f"{self.network.weights_name}+{self.matcher.weights_name}"
+            self.sha256 = self.network.sha256  # of the learned network; the matcher's are in `dvm info`
 
     def _network(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
         n = self.network.input_size
@@ -95,6 +102,6 @@ class FusedRotation:
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
         matched = self.matcher(ref_crop, query_crop, K_ref, K_query)
         network = None
-        if matched.confidence < self.fusion.matcher_confidence:
+        if self.network is not None and matched.confidence < self.fusion.matcher_confidence:
             network = self._network(ref_crop, query_crop, K_ref, K_query)
         return fuse(matched, network, self.fusion)

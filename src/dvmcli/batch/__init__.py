@@ -1,0 +1,297 @@
+"""Batch estimation: work items, the results writer, the local engine, shards and merging.
+
+An item is ``(id, spec)`` where ``spec`` is the keyword arguments of
+:meth:`dvmcli.api.Estimator.__call__` as plain JSON values (paths as strings,
+matrices as nested lists), or an :class:`~dvmcli.errors.InputError` for a
+line that could not be read. Every engine hands its results to one
+:class:`ResultsWriter`, which writes each id exactly once as a complete,
+fsynced JSON line, so ``--resume`` after a kill at any moment finishes the
+rest without loss or repetition.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from dvmcli.errors import InputError
+
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "ResultsWriter",
+    "DuplicateId",
+    "done_ids",
+    "estimate_item",
+    "folder_items",
+    "jsonable",
+    "merge_results",
+    "pairs_items",
+    "parse_shard",
+    "pending_items",
+    "run_local",
+    "safe_name",
+    "shard_items",
+    "write_item",
+]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+Item = tuple[str, "dict | InputError"]
+
+
+def jsonable(x: Any) -> Any:
+    """Paths -> str, arrays -> nested lists, recursively (items must cross process boundaries)."""
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def safe_name(pid: str) -> str:
+    """A file name from an id that cannot leave its folder."""
+    s = re.sub(r"[^A-Za-z0-9._-]+", "_", pid).strip("._") or "item"
+    return s[:120]
+
+
+def folder_items(ref: Path, qdir: Path, common: dict) -> Iterator[Item]:
+    """One item per image below ``qdir`` (sorted), id = path relative to it without suffix."""
+    files = sorted(p for p in qdir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {qdir}")
+    for p in files:
+        yield str(p.relative_to(qdir).with_suffix("")), jsonable({"ref": ref, "query": p, **common})
+
+
+def pairs_items(pairs: Path) -> Iterator[Item]:
+    """One item per line of a pairs file; unreadable lines become InputError items."""
+    from dvmcli.io.pairs import read_pairs
+
+    for lineno, spec, raw_id in read_pairs(pairs):
+        if isinstance(spec, InputError):
+            yield raw_id or f"line-{lineno}", spec
+            continue
+        yield spec.id, jsonable({
+            "ref": spec.ref, "query": spec.query, "prompt": spec.prompt, "K": spec.K,
+            "K_ref": spec.K_ref, "bbox": spec.bbox, "ref_bbox": spec.ref_bbox,
+            "ref_rotation": spec.ref_rotation, "ref_depth": spec.ref_depth,
+        })  # fmt: skip
+
+
+def done_ids(out: Path) -> set[str]:
+    """Ids already in an output file; a torn last line is cut off first."""
+    if not out.exists():
+        return set()
+    data = out.read_bytes()
+    cut = data.rfind(b"\n") + 1
+    if cut < len(data):
+        with open(out, "r+b") as fh:
+            fh.truncate(cut)
+    ids = set()
+    for line in data[:cut].decode("utf-8", errors="replace").splitlines():
+        try:
+            ids.add(str(json.loads(line)["id"]))
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    return ids
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"K/N"`` -> ``(K, N)`` with ``1 <= K <= N``."""
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+    if not m or not (1 <= int(m.group(1)) <= int(m.group(2))):
+        raise InputError(f"shard: expected K/N with 1 <= K <= N (e.g. 2/8), got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def shard_of(pid: str, n: int) -> int:
+    """The shard (1..n) of an id: a hash of the id alone, so every run agrees without coordination."""
+    h = int.from_bytes(hashlib.sha256(pid.encode("utf-8")).digest()[:8], "big")
+    return h % n + 1
+
+
+def shard_items(items: Iterable[Item], k: int, n: int) -> list[Item]:
+    """The items of shard ``k`` of ``n``; the n shards partition the ids."""
+    return [it for it in items if shard_of(it[0], n) == k]
+
+
+class DuplicateId(InputError):
+    """A pairs-file line whose id an earlier line already has."""
+
+    def __init__(self, pid: str, spec: dict | InputError) -> None:
+        super().__init__(f"duplicate id {pid!r}")
+        self.spec = spec if isinstance(spec, dict) else {}
+
+
+def estimate_item(est, pid: str, spec: dict | InputError) -> dict:
+    """One result record (validated) or the contract's error record; never raises for bad input."""
+    from dvmcli.io.results import validate_result
+
+    base = {"id": pid, "ref": None, "query": None}
+    try:
+        if isinstance(spec, DuplicateId) and spec.spec:
+            base.update(ref=str(spec.spec["ref"]), query=str(spec.spec["query"]))
+        if isinstance(spec, InputError):
+            raise spec
+        base.update(ref=str(spec["ref"]), query=str(spec["query"]))
+        res = est(id=pid, **spec).to_dict()
+        validate_result(res)
+        return res
+    except Exception as exc:  # one bad item must not stop the batch
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        return {**base, "error": msg}
+
+
+class ResultsWriter:
+    """Writes each id once, as a complete fsynced line; duplicates in the input become errors."""
+
+    def __init__(
+        self,
+        fh: IO[str],
+        done: set[str],
+        overlays: Path | None = None,
+        on_fail: Callable[[str, str], None] | None = None,
+    ) -> None:
+        self.fh = fh
+        self.written: set[str] = set(done)  # ids on disk, from earlier runs and this one
+        self.overlays = overlays
+        self.on_fail = on_fail
+        self.n_ok = self.n_fail = 0
+
+    def write(self, rec: dict, repeat: bool = False) -> bool:
+        """Append ``rec`` unless its id is already written (``repeat``: the error record of a
+        duplicate input line, written all the same); True if written."""
+        from dvmcli.io.results import append_jsonl
+
+        pid = str(rec["id"])
+        if pid in self.written and not repeat:
+            return False
+        self.written.add(pid)
+        append_jsonl(self.fh, rec)
+        if rec.get("error") is None:
+            self.n_ok += 1
+            if self.overlays is not None:
+                from dvmcli.viz import render_result, save_png
+
+                save_png(self.overlays / f"{safe_name(pid)}.png", render_result(rec))
+        else:
+            self.n_fail += 1
+            if self.on_fail:
+                self.on_fail(pid, rec["error"])
+        return True
+
+
+def pending_items(items: Iterable[Item], done: set[str]) -> list[Item]:
+    """Items still to do, in input order; a repeated id becomes a :class:`DuplicateId` item."""
+    todo, seen = [], set()
+    for pid, spec in items:
+        if pid in done:
+            continue
+        todo.append((pid, DuplicateId(pid, spec) if pid in seen else spec))
+        seen.add(pid)
+    return todo
+
+
+def write_item(writer: ResultsWriter, pid: str, spec: dict | InputError, rec: dict) -> None:
+    writer.write(rec, repeat=isinstance(spec, DuplicateId))
+
+
+def run_local(est, items: Iterable[Item], writer: ResultsWriter, advance: Callable[[], None]) -> None:
+    """Estimate the items one after the other in this process."""
+    for pid, spec in items:
+        write_item(writer, pid, spec, estimate_item(est, pid, spec))
+        advance()
+
+
+def merge_results(inputs: list[Path], output: Path) -> dict:
+    """Join shard outputs: every id once (the first complete line wins), torn lines dropped.
+
+    Returns counts: ``{"ids", "duplicates", "errors", "torn"}``.
+    """
+    from dvmcli.io.results import atomic_write_text, dumps
+
+    seen: dict[str, dict] = {}
+    dup = torn = 0
+    for p in inputs:
+        if not Path(p).is_file():
+            raise InputError(f"results file not found: {p}")
+        for line in Path(p).read_text(encoding="utf-8", errors="replace").splitlines():
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+                pid = str(rec["id"])
+            except (json.JSONDecodeError, KeyError, TypeError):
+                torn += 1
+                continue
+            if pid in seen:
+                dup += 1
+                continue
+            seen[pid] = rec
+    atomic_write_text(output, "".join(dumps(r) + "\n" for r in seen.values()))
+    errors = sum(1 for r in seen.values() if r.get("error") is not None)
+    return {"ids": len(seen), "duplicates": dup, "errors": errors, "torn": torn}
+
+
+def example_items(n: int) -> list[Item]:
+    """``n`` pairs cycling over the bundled examples, with their ground-truth boxes (for benchmarks)."""
+    root = Path(__file__).resolve().parents[3] / "examples"
+    names = ("duck", "domino", "soccerball")
+    if not all((root / x / "gt.json").is_file() for x in names):
+        raise InputError(f"bundled examples not found in {root}")
+    out = []
+    for i in range(n):
+        ex = root / names[i % len(names)]
+        g = json.loads((ex / "gt.json").read_text())
+        spec = {"ref": str(ex / "ref.png"), "query": str(ex / "query.png"), "K": str(ex / "K.json"),
+                "bbox": g["bbox"], "ref_bbox": g["ref_bbox"]}  # fmt: skip
+        out.append((f"{names[i % len(names)]}-{i:05d}", spec))
+    return out
+
+
+def bench_engines(config, items: list[Item], actors: tuple[int, ...] = (1, 2)) -> list[dict]:
+    """Pairs/s of the local engine and of the Ray engine with each actor count, start-up included.
+
+    Each run starts from nothing (its own estimator, and a fresh local Ray for
+    each Ray run), writes to a temporary file, and is timed end to end.
+    """
+    import tempfile
+    import time
+
+    from dvmcli.api import Estimator
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = [("local", 0), *(("ray", a) for a in actors)]
+        for engine, n_act in runs:
+            out = Path(tmp) / f"{engine}-{n_act}.jsonl"
+            t0 = time.perf_counter()
+            with open(out, "w", encoding="utf-8") as fh:
+                writer = ResultsWriter(fh, set())
+                if engine == "local":
+                    run_local(Estimator.from_pretrained(config=config), items, writer, lambda: None)
+                else:
+                    import ray
+
+                    from dvmcli.batch.ray_engine import run_ray
+
+                    run_ray(config, items, writer, lambda: None, actors=n_act)
+                    ray.shutdown()
+            wall = time.perf_counter() - t0
+            rows.append({"engine": engine, "actors": n_act, "pairs": len(items), "wall_s": wall,
+                         "pairs_per_s": len(items) / wall, "failed": writer.n_fail})  # fmt: skip
+    base = rows[0]["pairs_per_s"]
+    for r in rows:
+        r["ratio_to_local"] = r["pairs_per_s"] / base
+    return rows

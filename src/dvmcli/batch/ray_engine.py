@@ -1,0 +1,114 @@
+"""The Ray engine of `dvm batch`: a Ray dataset of pairs through a pool of estimator actors.
+
+Each actor builds one :class:`~dvmcli.api.Estimator` (weights loaded once) and
+estimates one pair per call; results stream back to the driver in input order
+and go through the same :class:`~dvmcli.batch.ResultsWriter` as the local
+engine, so the output file and ``--resume`` keep their guarantees. Ray Data
+restarts an actor whose process dies and runs its pair again; the writer keeps
+the first complete record of each id, so a retry is never written twice.
+
+Without an address (and without ``RAY_ADDRESS``) a local Ray starts on this
+machine; with one it joins that cluster. Needs the ``[ray]`` extra.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import asdict
+
+from dvmcli.batch import Item, ResultsWriter, estimate_item, write_item
+from dvmcli.config import EstimatorConfig
+from dvmcli.errors import InputError
+
+__all__ = ["EstimatorActor", "ray_available", "run_ray"]
+
+
+def ray_available() -> bool:
+    """Whether the optional ``ray[data]`` dependency imports."""
+    try:
+        import ray  # noqa: F401
+        import ray.data  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class EstimatorActor:
+    """One estimator per actor process; called on batches of ``{"id", "spec"}`` rows."""
+
+    def __init__(self, config: dict, threads: int) -> None:
+        import torch
+
+        from dvmcli.api import Estimator
+
+        if threads > 0:
+            torch.set_num_threads(threads)
+        self.est = Estimator.from_pretrained(config=EstimatorConfig(**config))
+
+    def __call__(self, batch: dict) -> dict:
+        out = []
+        for pid, spec in zip(batch["id"], batch["spec"], strict=True):
+            out.append(json.dumps(estimate_item(self.est, str(pid), json.loads(str(spec)))))
+        return {"id": list(batch["id"]), "result": out}
+
+
+def _init_ray(address: str | None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    kw = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+    try:
+        if address or os.environ.get("RAY_ADDRESS"):
+            ray.init(address=address or os.environ["RAY_ADDRESS"], **kw)
+        else:
+            ray.init(**kw)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"cannot start or join Ray ({address or 'local'}): {first}") from None
+
+
+def run_ray(
+    config: EstimatorConfig,
+    items: list[Item],
+    writer: ResultsWriter,
+    advance: Callable[[], None],
+    *,
+    actors: int = 2,
+    address: str | None = None,
+    threads_per_actor: int = 1,
+) -> None:
+    """Estimate ``items`` on ``actors`` Ray actors; results reach ``writer`` in input order."""
+    if not ray_available():
+        raise InputError("the ray engine needs the optional extra: pip install 'dvmcli[ray]'")
+    import ray.data
+
+    good = [{"id": pid, "spec": json.dumps(spec)} for pid, spec in items if not isinstance(spec, InputError)]
+    rows = iter(())
+    if good:
+        _init_ray(address)
+        ctx = ray.data.DataContext.get_current()
+        ctx.execution_options.preserve_order = True  # results in input order, as the local engine's
+        ctx.enable_progress_bars = False  # the CLI draws its own
+        ds = ray.data.from_items(good, override_num_blocks=min(len(good), 4 * actors))
+        ds = ds.map_batches(
+            EstimatorActor,
+            fn_constructor_kwargs={"config": asdict(config), "threads": threads_per_actor},
+            batch_size=1,
+            batch_format="numpy",
+            compute=ray.data.ActorPoolStrategy(size=actors),
+            num_cpus=1,
+        )
+        rows = iter(ds.iter_rows())
+    # Unreadable and duplicate lines need no worker; they keep their place in the output.
+    for pid, spec in items:
+        rec = (
+            estimate_item(None, pid, spec)
+            if isinstance(spec, InputError)
+            else json.loads(str(next(rows)["result"]))
+        )
+        write_item(writer, pid, spec, rec)
+        advance()
+    next(rows, None)  # let the dataset's iterator finish while Ray is still up

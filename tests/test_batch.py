@@ -1,0 +1,144 @@
+"""Batch engines: shards and merging, the Ray engine against the local one, a killed Ray worker."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+from click.testing import CliRunner
+
+from dvmcli.batch import parse_shard, shard_items, shard_of
+from dvmcli.batch.ray_engine import ray_available
+from dvmcli.cli import cli
+from dvmcli.errors import InputError
+from dvmcli.io.results import load_results
+
+from .conftest import EXAMPLES
+
+needs_ray = pytest.mark.skipif(
+    not ray_available(), reason="the [ray] extra is not installed (pip install ray[data])"
+)
+
+
+def run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def pairs_file(tmp_path, n: int, broken: bool = False):
+    """n pairs over the three bundled examples (GT boxes), optionally with a broken line and a duplicate."""
+    names = ("duck", "domino", "soccerball")
+    lines = []
+    for i in range(n):
+        ex = EXAMPLES / names[i % 3]
+        g = json.loads((ex / "gt.json").read_text())
+        rec = {"id": f"p{i:02d}", "ref": str(ex / "ref.png"), "query": str(ex / "query.png"),
+               "K": str(ex / "K.json"), "bbox": g["bbox"], "ref_bbox": g["ref_bbox"]}  # fmt: skip
+        lines.append(json.dumps(rec))
+    if broken:
+        lines[1:1] = ["{not json"]
+        lines.append(lines[0])  # a duplicate id
+    p = tmp_path / "pairs.jsonl"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_shards_partition_the_ids():
+    items = [(f"id-{i}", {}) for i in range(200)]
+    parts = [shard_items(items, k, 4) for k in range(1, 5)]
+    ids = [pid for part in parts for pid, _ in part]
+    assert sorted(ids) == sorted(pid for pid, _ in items)
+    assert all(len(p) > 20 for p in parts)  # a hash, not a block split
+    assert shard_of("id-7", 4) == shard_of("id-7", 4)
+    assert parse_shard(" 2/8 ") == (2, 8)
+    for bad in ("0/3", "4/3", "1/0", "x", "1-3"):
+        with pytest.raises(InputError, match="shard"):
+            parse_shard(bad)
+
+
+def test_shards_then_merge_cover_every_id_once(tmp_path):
+    p = pairs_file(tmp_path, 6)
+    outs = []
+    for k in (1, 2, 3):
+        out = tmp_path / f"s{k}.jsonl"
+        r = run("batch", "--pairs", p, "-o", out, "--shard", f"{k}/3", "--no-timings")
+        assert r.exit_code == 0, r.output
+        outs.append(out)
+    merged = tmp_path / "all.jsonl"
+    r = run("merge", *outs, outs[0], "-o", merged, "--pairs", p)  # a shard given twice: duplicates dropped
+    assert r.exit_code == 0, r.output
+    assert "all 6 ids" in r.stderr
+    assert sorted(x["id"] for x in load_results(merged)) == [f"p{i:02d}" for i in range(6)]
+    r = run("merge", outs[0], "-o", merged, "--pairs", p)
+    assert r.exit_code == 2 and "missing" in r.output
+    r = run("batch", "--pairs", p, "-o", merged, "--shard", "4/3")
+    assert r.exit_code == 2 and "error: shard" in r.output
+
+
+def test_address_needs_the_ray_engine(tmp_path):
+    r = run("batch", "--pairs", pairs_file(tmp_path, 1), "-o", tmp_path / "o.jsonl", "--address", "x:1")
+    assert r.exit_code == 2 and "--address needs --engine ray" in r.output
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+@needs_ray
+def test_ray_engine_output_equals_the_local_engine(tmp_path, local_ray):
+    p = pairs_file(tmp_path, 6, broken=True)
+    local, remote = tmp_path / "local.jsonl", tmp_path / "ray.jsonl"
+    r1 = run("batch", "--pairs", p, "-o", local, "--no-timings")
+    r2 = run("batch", "--pairs", p, "-o", remote, "--no-timings", "--engine", "ray", "--actors", "2")
+    assert r1.exit_code == r2.exit_code == 1  # the broken and duplicate lines
+    assert local.read_bytes() == remote.read_bytes()
+    ids = [x["id"] for x in load_results(remote)]
+    assert ids[:2] == ["p00", "line-2"] and ids.count("p00") == 2  # a duplicate line keeps its error record
+
+
+def _worker_pid() -> int | None:
+    """A Ray Data actor process (its title names the map worker) of this machine."""
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as fh:
+                    if b"MapWorker" in fh.read():
+                        return int(d)
+            except OSError:
+                continue
+    return None
+
+
+@needs_ray
+def test_a_killed_ray_worker_loses_and_doubles_nothing(tmp_path, local_ray):
+    p = pairs_file(tmp_path, 18)
+    out = tmp_path / "ray.jsonl"
+    killed = []
+
+    def killer():
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            if out.exists() and out.read_text().count("\n") >= 2:  # mid-run: some results are in
+                pid = _worker_pid()
+                if pid:
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                    return
+            time.sleep(0.05)
+
+    t = threading.Thread(target=killer)
+    t.start()
+    r = run("batch", "--pairs", p, "-o", out, "--no-timings", "--engine", "ray", "--actors", "2")
+    t.join()
+    assert killed, "no worker was killed (the run ended first)"
+    assert r.exit_code == 0, r.output
+    ids = [x["id"] for x in load_results(out)]
+    assert sorted(ids) == [f"p{i:02d}" for i in range(18)]  # every id exactly once
