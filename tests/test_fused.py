@@ -138,3 +138,36 @@ def test_the_network_branch_runs_when_switched_on():
     out = on(flat, flat.copy(), K, K)
     assert out.source == "dvmnet" and np.all(np.isfinite(out.delta_R))
     assert on.weights_name.startswith("dvmnet-lite-wip+")
+
+
+@needs_wheels
+def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
+    from dvmcli.rotation.matching import FeatureMatching
+
+    be = FeatureMatching(features="xfeat,aliked-n16")
+    assert len(be.stages) == 2 and "aliked-lightglue" in be.weights_name
+    calls = []
+    second = be.stages[1][0]
+
+    def spy(img):
+        calls.append(img.shape)
+        return second(img)
+
+    be.stages[1] = (spy, be.stages[1][1])
+    img = textured(256, seed=6)
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    assert be(img, img.copy(), K, K).confidence > 0.9 and calls == []  # XFeat was sure
+    flat = np.full((256, 256, 3), 128, np.uint8)
+    out = be(flat, flat.copy(), K, K)  # nothing to match: both stages run, identity with confidence 0
+    assert len(calls) == 2 and out.confidence == 0.0
+    with pytest.raises(ValueError, match="single extractor"):
+        FeatureMatching(features="xfeat,sift", matcher="mnn")
+    with pytest.raises(ValueError, match="valid names"):
+        FeatureMatching(features="xfeat,superpoint")
+
+
+def test_the_identity_fallback_says_why():
+    on = fuse(est(20, 0.1), est(40, 0.6), FusionConfig(network_min_angle_deg=100.0))
+    off = fuse(est(20, 0.1), None, FusionConfig())
+    assert "network saw a small rotation" in on.warnings[0]
+    assert "network branch is off" in off.warnings[0]

@@ -53,11 +53,9 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
             ("feature matching was unreliable; rotation from the coarse voxel network", *network.warnings),
             "dvmnet",
         )
+    why = "the network saw a small rotation" if use_network else "the network branch is off"
     return RotationEstimate(
-        np.eye(3),
-        0.0,
-        ("feature matching was unreliable and the network saw a small rotation; identity reported",),
-        "identity",
+        np.eye(3), 0.0, (f"feature matching was unreliable and {why}; identity reported",), "identity"
     )
 
 

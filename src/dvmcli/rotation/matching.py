@@ -19,7 +19,7 @@ from dvmcli.rotation.two_view import solve_rotation
 
 __all__ = ["CONFIDENCE_FIT", "DEFAULT_FEATURES", "FeatureMatching", "MatchStats", "matching_confidence"]
 
-DEFAULT_FEATURES = "xfeat"
+DEFAULT_FEATURES = "xfeat,aliked-n16"  # fast XFeat first; ALIKED where XFeat is not confident
 # Crop side per extractor: learned features see small objects better upsampled;
 # SIFT keeps the classical baseline's 384.
 _INPUT_SIZE = {"sift": 384}
@@ -31,6 +31,9 @@ DEFAULT_MAX_KEYPOINTS = 1024  # LighterGlue's cost grows ~quadratically with it;
 # and 256 px, 22 of them matched within 15 deg; `scripts/calibrate_matching.py`).
 # At 0.5 it kept 5 pairs, 4 of them within 15 deg.
 CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
+
+
+CASCADE_STOP = 0.5  # a cascade stops at the first extractor this confident (the fusion's threshold)
 
 
 @dataclass(frozen=True)
@@ -73,36 +76,55 @@ class FeatureMatching:
         from dvmcli.features import default_matcher, get_extractor, get_matcher
         from dvmcli.features.sources import sha256
 
+        # "a,b": a cascade; b runs only where a is not confident (CASCADE_STOP).
         self.features = features or DEFAULT_FEATURES
-        self.extractor = get_extractor(self.features, max_keypoints=max_keypoints)
-        self.matcher_name = matcher or default_matcher(self.features)
-        self.matcher = get_matcher(self.matcher_name, self.features)
-        self.input_size = int(
-            input_size or _INPUT_SIZE.get(self.features, DEFAULT_INPUT_SIZE)
-        )  # crop side, px
+        names = [n.strip() for n in self.features.split(",") if n.strip()]
+        if not names:
+            raise ValueError("features: give an extractor name, or several separated by commas")
+        if matcher is not None and len(names) > 1:
+            raise ValueError("a matcher can be named only for a single extractor, not for a cascade")
+        self.stages = [
+            (get_extractor(n, max_keypoints=max_keypoints), get_matcher(matcher or default_matcher(n), n))
+            for n in names
+        ]
+        self.extractor, self.matcher = self.stages[0]
+        self.input_size = int(input_size or max(_INPUT_SIZE.get(n, DEFAULT_INPUT_SIZE) for n in names))  # px
         self.solver = solver  # "poselib" or "opencv"
         self.threshold_px = float(threshold_px)  # inlier threshold, crop pixels
         self.seed = int(seed)  # RANSAC seed, so results are reproducible
-        files = (*self.extractor.sources, *self.matcher.sources)
+        files = tuple(dict.fromkeys(f for ex, m in self.stages for f in (*ex.sources, *m.sources)))
         self.weights_name = "+".join(files) if files else None
         shas = [s for s in (sha256(f) for f in files) if s]
         self.sha256 = shas[0] if len(shas) == 1 else ("+".join(s[:16] for s in shas) or None)
         self.last_stats: MatchStats | None = None  # of the latest call, for calibration scripts
 
-    def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
-        identity = np.eye(3)
-        f0, f1 = self.extractor(ref_crop), self.extractor(query_crop)
-        m = self.matcher(f0, f1)
+    def _stage(self, extractor, matcher, ref_crop, query_crop, K_ref, K_query):
+        f0, f1 = extractor(ref_crop), extractor(query_crop)
+        m = matcher(f0, f1)
         sol = None
         if len(m) >= 8:
             p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
             sol = solve_rotation(p0, p1, K_ref, K_query, self.solver, self.threshold_px, self.seed)
-        kp = (len(f0), len(f1))
-        if sol is None or not np.all(np.isfinite(sol.R)):
-            self.last_stats = MatchStats(kp, len(m), 0, "none")
-            why = f"only {len(m)} feature matches" if len(m) < 8 else "no consistent two-view geometry"
-            return RotationEstimate(identity, 0.0, (f"{why}; rotation unknown",))
-        self.last_stats = MatchStats(kp, len(m), sol.n_inliers, sol.model)
-        conf = matching_confidence(sol.n_inliers, len(m))
+        if sol is not None and not np.all(np.isfinite(sol.R)):
+            sol = None
+        conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(m))
+        return sol, conf, MatchStats((len(f0), len(f1)), len(m), 0 if sol is None else sol.n_inliers,
+                                     "none" if sol is None else sol.model)  # fmt: skip
+
+    def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
+        best = None
+        for extractor, matcher in self.stages:
+            cur = self._stage(extractor, matcher, ref_crop, query_crop, K_ref, K_query)
+            if best is None or cur[1] > best[1]:
+                best = cur
+            if best[1] >= CASCADE_STOP:
+                break
+        sol, conf, self.last_stats = best
+        if sol is None:
+            st = self.last_stats
+            why = (
+                f"only {st.matches} feature matches" if st.matches < 8 else "no consistent two-view geometry"
+            )
+            return RotationEstimate(np.eye(3), 0.0, (f"{why}; rotation unknown",))
         warns = ("few consistent matches; rotation unreliable",) if conf < 0.3 else ()
         return RotationEstimate(sol.R, conf, warns)
