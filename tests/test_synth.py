@@ -120,3 +120,33 @@ def test_synth_cli(tmp_path):
 
 def test_colour_names():
     assert colour_name((0.9, 0.1, 0.1)) == "red" and colour_name((0.1, 0.2, 0.9)) == "blue"
+
+
+def test_box_uvs_cover_the_texture_without_collapsing():
+    from dvmcli.synth.assets import box_uvs
+
+    # An octahedron: every face is equally tilted, two vertices sit at the poles.
+    V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
+    F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    uv, ft = box_uvs(V, F, fn)
+    assert uv.shape == (24, 2) and ft.shape == (8, 3) and np.all((uv >= 0) & (uv <= 1))
+    tri = uv[ft]  # (8, 3, 2)
+    area = 0.5 * np.abs(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    assert np.all(area > 0.05)  # no face squeezed to a sliver (a spherical map collapses at the poles)
+
+
+def test_textures_include_photos_and_full_contrast(tmp_path):
+    from PIL import Image
+
+    from dvmcli.synth.dataset import make_textures, photo_sources
+
+    photos = photo_sources()
+    assert all(p.is_file() for p in photos)
+    paths = make_textures(tmp_path, 10, seed=0, size=64)
+    assert len(paths) == 10 and all(p.is_file() for p in paths)
+    for p in paths:
+        a = np.asarray(Image.open(p).convert("L"), np.float32)
+        assert a.max() - a.min() > 60, p  # high contrast, something to match
+    if photos:  # kinds 5-9 are photo crops: many distinct grey levels
+        assert len(np.unique(np.asarray(Image.open(paths[7]).convert("L")))) > 60  # cells have <= 40

@@ -3,7 +3,7 @@
 pybullet_data's procedural ``random_urdfs`` meshes have no UVs or normals, so
 every mesh is rewritten once into a cache folder as a normalised OBJ: centred
 on its bounding-box centre, bounding-sphere radius 1, per-vertex normals, and
-UVs (its own where it has them, else a spherical projection).
+UVs (its own where it has them, else a box projection).
 """
 
 from __future__ import annotations
@@ -73,6 +73,23 @@ def load_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.
     return Va, Fa, np.asarray(VT, dtype=np.float64), Ta
 
 
+def box_uvs(V: np.ndarray, F: np.ndarray, face_normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Box projection: each triangle takes UVs from the two axes its normal is most across.
+
+    ``V`` ``(N,3)`` in the unit ball, ``F`` ``(M,3)``; returns UVs ``(3M,2)`` in [0, 1]
+    and per-corner UV indices ``(M,3)``. Unlike a spherical projection it does not
+    collapse at the poles, so a texture keeps its scale over the whole surface.
+    """
+    axis = np.abs(face_normals).argmax(1)  # (M,)
+    plane = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # the two other axes
+    corners = V[F]  # (M, 3, 3)
+    uv = np.take_along_axis(corners, plane[:, None, :].repeat(3, 1), axis=2)  # (M, 3, 2)
+    # Opposite faces of the box get mirrored offsets, so they do not show the same patch.
+    sign = np.sign(np.take_along_axis(face_normals, axis[:, None], 1))  # (M, 1)
+    uv = 0.5 + 0.5 * uv * sign[:, :, None]
+    return np.clip(uv.reshape(-1, 2), 0.0, 1.0), np.arange(3 * len(F)).reshape(-1, 3)
+
+
 def normalise_mesh(src: Path, dst: Path) -> np.ndarray | None:
     """Write the normalised OBJ of ``src`` to ``dst``; return its vertices, or None if unusable."""
     V, F, UV, FT = load_obj(src)
@@ -92,15 +109,7 @@ def normalise_mesh(src: Path, dst: Path) -> np.ndarray | None:
         np.add.at(N, F[:, k], fn)
     N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
     if UV is None:
-        d = V / np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-12)
-        UV = np.stack(
-            [
-                0.5 + np.arctan2(d[:, 0], d[:, 2]) / (2 * np.pi),
-                0.5 + np.arcsin(np.clip(d[:, 1], -1, 1)) / np.pi,
-            ],
-            1,
-        )
-        FT = F
+        UV, FT = box_uvs(V, F, fn)
     lines = [f"v {a:.6f} {b:.6f} {c:.6f}" for a, b, c in V]
     lines += [f"vt {a:.6f} {b:.6f}" for a, b in UV]
     lines += [f"vn {a:.6f} {b:.6f} {c:.6f}" for a, b, c in N]
@@ -116,7 +125,8 @@ def normalise_mesh(src: Path, dst: Path) -> np.ndarray | None:
 
 
 def _cached(name: str, src: Path, texture: Path | None, cache: Path) -> MeshAsset | None:
-    key = hashlib.sha1(str(src).encode()).hexdigest()[:8]
+    # The version in the key makes caches from before box UVs regenerate.
+    key = hashlib.sha1(f"{src}|box-uv-1".encode()).hexdigest()[:8]
     dst = cache / f"{name}-{key}.obj"
     vfile = dst.with_suffix(".npy")
     if dst.exists() and vfile.exists():

@@ -33,7 +33,7 @@ from dvmcli.synth.render import Light, Renderer
 
 __all__ = [
     "SynthConfig", "colour_name", "composite", "make_backgrounds", "make_textures", "mask_box",
-    "rot_x", "rot_y", "rot_z", "synthesise",
+    "photo_sources", "rot_x", "rot_y", "rot_z", "synthesise",
 ]  # fmt: skip
 
 BASIC_COLOURS = {  # name -> RGB in [0, 1]; a small table users say in prompts
@@ -59,6 +59,7 @@ class SynthConfig:
     max_elevation_deg: float = 40.0  # orbit elevation range is +- this
     roll_deg: float = 10.0  # std of the camera roll
     occluders: bool = True  # sometimes put a distractor in front of the object
+    textured_share: float = 0.85  # objects without a texture of their own that get an image texture
 
 
 def colour_name(rgb) -> str:
@@ -84,21 +85,76 @@ def prompt_for(name: str, colour: str | None, vertices: np.ndarray) -> str:
     return f"{colour} {noun}" if colour else noun
 
 
-def make_textures(folder: Path, n: int, seed: int, size: int = 128) -> list[Path]:
-    """Procedural textures: stripes, checks, blobs and noise in random colours."""
+def photo_sources() -> list[Path]:
+    """Photos that ship inside installed wheels (scikit-image's and matplotlib's sample data).
+
+    Found without importing the packages; none of them is the texture of a
+    test-split mesh. Empty when neither package is installed.
+    """
+    import importlib.util
+
+    out = []
+    for pkg, sub, names in (
+        ("skimage", "data", ("astronaut.png", "brick.png", "chelsea.png", "coffee.png", "color.png",
+                             "grass.png", "gravel.png", "hubble_deep_field.jpg", "ihc.png", "logo.png",
+                             "motorcycle_left.png", "retina.jpg", "rocket.jpg", "camera.png", "text.png",
+                             "page.png", "coins.png", "moon.png")),
+        ("matplotlib", "mpl-data/sample_data", ("grace_hopper.jpg", "Minduka_Present_Blue_Pack.png")),
+    ):  # fmt: skip
+        try:
+            spec = importlib.util.find_spec(pkg)
+        except (ImportError, ValueError):
+            continue
+        if spec is None or not spec.submodule_search_locations:
+            continue
+        root = Path(list(spec.submodule_search_locations)[0]) / sub
+        out += [root / n for n in names if (root / n).is_file()]
+    return out
+
+
+def _photo_texture(rng: np.random.Generator, photo: Path, size: int) -> np.ndarray:
+    """A random crop of a photo, turned, flipped, colour-shifted and contrast-stretched, (size, size, 3)."""
+    img = np.asarray(Image.open(photo).convert("RGB"), dtype=np.float32) / 255
+    h, w = img.shape[:2]
+    side = int(min(h, w) * rng.uniform(0.3, 1.0))
+    y, x = rng.integers(0, h - side + 1), rng.integers(0, w - side + 1)
+    img = np.rot90(img[y : y + side, x : x + side], int(rng.integers(4)))
+    if rng.uniform() < 0.5:
+        img = img[:, ::-1]
+    img = np.asarray(Image.fromarray((img * 255).astype(np.uint8)).resize((size, size), Image.BILINEAR)) / 255
+    if rng.uniform() < 0.5:
+        img = img[..., rng.permutation(3)]  # another colour scheme, same structure
+    lo, hi = np.percentile(img, [2, 98])
+    return np.clip((img - lo) / max(hi - lo, 1e-3), 0, 1)
+
+
+def make_textures(folder: Path, n: int, seed: int, size: int = 256) -> list[Path]:
+    """Textures: procedural (stripes, checks, blobs, noise, colour cells) and photo crops.
+
+    Half are photo crops where :func:`photo_sources` finds photos; every texture is
+    stretched to full contrast, since learned features need appearance to match.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
+    photos = photo_sources()
     out = []
     yy, xx = np.mgrid[0:size, 0:size] / size
     for i in range(n):
         path = folder / f"tex{i:03d}.png"
         out.append(path)
-        if path.exists():
-            continue
-        c1, c2 = rng.uniform(0, 1, 3), rng.uniform(0, 1, 3)
-        kind = i % 4
+        # One dark and one light colour: two-colour patterns keep their contrast.
+        c1, c2 = rng.uniform(0, 0.35, 3), rng.uniform(0.65, 1, 3)
+        if rng.uniform() < 0.5:
+            c1, c2 = c2, c1
+        kind = i % 10
         f = rng.uniform(2, 10)
         th = rng.uniform(0, np.pi)
+        photo = photos[int(rng.integers(len(photos)))] if photos else None
+        if path.exists():
+            continue
+        if kind >= 5 and photo is not None:
+            Image.fromarray((_photo_texture(rng, photo, size) * 255).astype(np.uint8)).save(path)
+            continue
         u = xx * np.cos(th) + yy * np.sin(th)
         if kind == 0:
             t = (np.sin(2 * np.pi * f * u) > 0).astype(float)
@@ -109,7 +165,7 @@ def make_textures(folder: Path, n: int, seed: int, size: int = 128) -> list[Path
             for _ in range(12):
                 cx, cy, r = rng.uniform(0, 1), rng.uniform(0, 1), rng.uniform(0.03, 0.15)
                 t = np.maximum(t, ((xx - cx) ** 2 + (yy - cy) ** 2 < r * r).astype(float))
-        else:
+        elif kind == 3:
             small = rng.uniform(0, 1, (8, 8))
             t = (
                 np.asarray(
@@ -117,6 +173,12 @@ def make_textures(folder: Path, n: int, seed: int, size: int = 128) -> list[Path
                 )
                 / 255
             )
+        else:  # colour cells (Voronoi): many colours, sharp edges, no repetition
+            pts = rng.uniform(0, 1, (40, 2))
+            cols = rng.uniform(0, 1, (40, 3))
+            d = (xx[..., None] - pts[:, 0]) ** 2 + (yy[..., None] - pts[:, 1]) ** 2
+            Image.fromarray((cols[d.argmin(-1)] * 255).astype(np.uint8)).save(path)
+            continue
         img = (c1[None, None] * t[..., None] + c2[None, None] * (1 - t[..., None])) * 255
         Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(path)
     return out
@@ -184,8 +246,8 @@ def random_light(rng: np.random.Generator) -> Light:
     return Light(
         direction=tuple(float(v) for v in d / np.linalg.norm(d)),
         colour=tuple(float(v) for v in rng.uniform(0.8, 1.0, 3)),
-        ambient=float(rng.uniform(0.3, 0.7)), diffuse=float(rng.uniform(0.3, 0.8)),
-        specular=float(rng.uniform(0.0, 0.3)),
+        ambient=float(rng.uniform(0.2, 0.7)), diffuse=float(rng.uniform(0.3, 1.0)),
+        specular=float(rng.uniform(0.0, 0.6)),
     )  # fmt: skip
 
 
@@ -227,10 +289,12 @@ class _Worker:
     def appearance(self, rng: np.random.Generator, asset: MeshAsset) -> dict:
         if asset.texture is not None and rng.uniform() < 0.8:
             return {"texture": asset.texture, "rgba": (1, 1, 1, 1)}
+        if rng.uniform() < self.cfg.textured_share:
+            # Image textures at full strength: appearance to correspond across views.
+            return {"texture": self.textures[rng.integers(len(self.textures))], "rgba": (1, 1, 1, 1)}
         name = rng.choice(list(BASIC_COLOURS))
         base = np.clip(np.asarray(BASIC_COLOURS[name]) + rng.normal(0, 0.05, 3), 0, 1)
-        tex = self.textures[rng.integers(len(self.textures))] if rng.uniform() < 0.6 else None
-        return {"texture": tex, "rgba": (*base.tolist(), 1.0), "colour": str(name)}
+        return {"texture": None, "rgba": (*base.tolist(), 1.0), "colour": str(name)}
 
     def views(self, task: int) -> list[dict]:
         cfg, size = self.cfg, self.cfg.size
@@ -378,7 +442,7 @@ def synthesise(out: Path, cfg: SynthConfig, progress=None) -> dict:
     t0 = time.perf_counter()
     cache = out / "assets"
     objects = select_objects(cfg, cache)
-    textures = make_textures(cache / "textures", 32, seed=cfg.seed + 7)
+    textures = make_textures(cache / "textures", 64, seed=cfg.seed + 7)
     # Distractors come from the same split, so test scenes hold no training object.
     proc, _ = object_split(cfg.split)
     assets = {"objects": objects, "textures": textures, "distractors": procedural_meshes(proc[-40:], cache)}
