@@ -132,7 +132,8 @@ def test_box_uvs_cover_the_texture_without_collapsing():
     uv, ft = box_uvs(V, F, fn)
     assert uv.shape == (24, 2) and ft.shape == (8, 3) and np.all((uv >= 0) & (uv <= 1))
     tri = uv[ft]  # (8, 3, 2)
-    area = 0.5 * np.abs(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     assert np.all(area > 0.05)  # no face squeezed to a sliver (a spherical map collapses at the poles)
 
 
