@@ -24,6 +24,10 @@ needs_ray = pytest.mark.skipif(
 )
 
 
+# The engines are under test here, not the rotation: the fast single extractor keeps them quick.
+FAST = ("--features", "xfeat")
+
+
 def run(*args):
     return CliRunner().invoke(cli, [str(a) for a in args])
 
@@ -64,7 +68,7 @@ def test_shards_then_merge_cover_every_id_once(tmp_path):
     outs = []
     for k in (1, 2, 3):
         out = tmp_path / f"s{k}.jsonl"
-        r = run("batch", "--pairs", p, "-o", out, "--shard", f"{k}/3", "--no-timings")
+        r = run("batch", "--pairs", p, "-o", out, "--shard", f"{k}/3", "--no-timings", *FAST)
         assert r.exit_code == 0, r.output
         outs.append(out)
     merged = tmp_path / "all.jsonl"
@@ -96,8 +100,8 @@ def local_ray():
 def test_ray_engine_output_equals_the_local_engine(tmp_path, local_ray):
     p = pairs_file(tmp_path, 6, broken=True)
     local, remote = tmp_path / "local.jsonl", tmp_path / "ray.jsonl"
-    r1 = run("batch", "--pairs", p, "-o", local, "--no-timings")
-    r2 = run("batch", "--pairs", p, "-o", remote, "--no-timings", "--engine", "ray", "--actors", "2")
+    r1 = run("batch", "--pairs", p, "-o", local, "--no-timings", *FAST)
+    r2 = run("batch", "--pairs", p, "-o", remote, "--no-timings", "--engine", "ray", "--actors", "2", *FAST)
     assert r1.exit_code == r2.exit_code == 1  # the broken and duplicate lines
     assert local.read_bytes() == remote.read_bytes()
     ids = [x["id"] for x in load_results(remote)]
@@ -121,11 +125,10 @@ def _worker_pid() -> int | None:
 def test_a_killed_ray_worker_loses_and_doubles_nothing(tmp_path, local_ray):
     p = pairs_file(tmp_path, 18)
     out = tmp_path / "ray.jsonl"
-    killed = []
+    killed, finished = [], threading.Event()
 
     def killer():
-        deadline = time.time() + 120
-        while time.time() < deadline and not killed:
+        while not finished.is_set() and not killed:
             if out.exists() and out.read_text().count("\n") >= 2:  # mid-run: some results are in
                 pid = _worker_pid()
                 if pid:
@@ -136,8 +139,11 @@ def test_a_killed_ray_worker_loses_and_doubles_nothing(tmp_path, local_ray):
 
     t = threading.Thread(target=killer)
     t.start()
-    r = run("batch", "--pairs", p, "-o", out, "--no-timings", "--engine", "ray", "--actors", "2")
-    t.join()
+    try:
+        r = run("batch", "--pairs", p, "-o", out, "--no-timings", "--engine", "ray", "--actors", "2", *FAST)
+    finally:
+        finished.set()
+        t.join()
     assert killed, "no worker was killed (the run ended first)"
     assert r.exit_code == 0, r.output
     ids = [x["id"] for x in load_results(out)]
