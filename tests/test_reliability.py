@@ -33,7 +33,8 @@ def test_sigkill_then_resume_gives_every_id_once(tmp_path):
     pairs = _many_pairs(tmp_path, 40)
     out = tmp_path / "out.jsonl"
     # The fast single extractor: the writer and --resume are under test here, not the rotation.
-    cmd = [sys.executable, "-m", "dvmcli", "batch", "--pairs", str(pairs), "-o", str(out), "--features", "xfeat"]
+    cmd = [sys.executable, "-m", "dvmcli", "batch", "--pairs", str(pairs), "-o", str(out)]
+    cmd += ["--features", "xfeat"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     rng = np.random.default_rng()
