@@ -59,15 +59,15 @@ def get_rotation_backend(
     register_builtin_backends()
     factory = ROTATIONS.get(name)
     accepts = getattr(factory, "accepts", frozenset())
-    for option, value in (("weights", weights), ("features", features)):
-        if value is not None and option not in accepts:
+    opts = {k: v for k, v in (("weights", weights), ("features", features)) if v is not None}
+    for option in opts:
+        if option not in accepts:
             users = ", ".join(
                 n for n in ROTATIONS.names() if option in getattr(ROTATIONS.get(n), "accepts", ())
             )
             raise InputError(
                 f"--{option} does not apply to the {name!r} rotation backend (it is for: {users})"
             )
-    opts = {k: v for k, v in (("weights", weights), ("features", features)) if v is not None}
     return factory(**opts, **kwargs)
 
 

@@ -33,7 +33,7 @@ def network_confidence(out: dict, i: int = 0) -> float:
 
 @ROTATIONS.register("dvmnet")
 class DVMNetRotation:
-    """DVMNet++ deep voxel matching (weights: bundled 'dvmnet-lite' or a path)."""
+    """DVMNet++ deep voxel matching (weights: bundled 'dvmnet-lite-wip' by default, or a path)."""
 
     name = "dvmnet"
     accepts = frozenset({"weights"})
