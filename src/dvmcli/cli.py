@@ -251,19 +251,13 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
         items = list(folder_items(ref, query_dir, common))
     if shard is not None:
         items = shard_items(items, *parse_shard(shard))
-    if engine == "local":
+    if engine == "local" and threads:
         import torch
 
-        if threads:
-            torch.set_num_threads(threads)
-        est = _estimator(weights, detector, rotation, device, no_timings, features)
-    else:
-        from dvmcli.config import EstimatorConfig
-
-        # Built here first so that bad options fail before any worker starts.
-        cfg = EstimatorConfig(rotation=rotation, weights=weights, features=features, detector=detector,
-                              device=device, record_timings=not no_timings)  # fmt: skip
-        _estimator(weights, detector, rotation, device, no_timings, features)
+        torch.set_num_threads(threads)
+    # Built here for the Ray engine too: bad options fail before any worker starts,
+    # and the workers get this estimator's config.
+    est = _estimator(weights, detector, rotation, device, no_timings, features)
     done = done_ids(output) if resume else set()
     if not resume and output.exists():
         output.unlink()
@@ -283,7 +277,7 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
         else:
             from dvmcli.batch.ray_engine import run_ray
 
-            run_ray(cfg, todo, writer, advance, actors=actors, address=address)
+            run_ray(est.config, todo, writer, advance, actors=actors, address=address)
     n_skip = len(items) - len(todo)
     console.print(f"{writer.n_ok} ok, {writer.n_fail} failed, {n_skip} skipped (already done) -> {output}")
     if writer.n_fail:
@@ -657,12 +651,9 @@ def bench(
 
     if engine == "ray":
         from dvmcli.batch import bench_engines, example_items
-        from dvmcli.config import EstimatorConfig
 
-        _estimator(weights, detector, rotation, device, no_timings, features)  # bad options fail here
-        cfg = EstimatorConfig(rotation=rotation, weights=weights, features=features, detector=detector,
-                              device=device)  # fmt: skip
-        rows = bench_engines(cfg, example_items(n_pairs))
+        est = _estimator(weights, detector, rotation, device, no_timings, features)  # bad options fail here
+        rows = bench_engines(est.config, example_items(n_pairs))
         if as_json:
             click.echo(json.dumps(rows, indent=2))
             return
