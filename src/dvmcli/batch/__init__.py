@@ -37,7 +37,6 @@ __all__ = [
     "run_local",
     "safe_name",
     "shard_items",
-    "write_item",
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -203,14 +202,10 @@ def pending_items(items: Iterable[Item], done: set[str]) -> list[Item]:
     return todo
 
 
-def write_item(writer: ResultsWriter, pid: str, spec: dict | InputError, rec: dict) -> None:
-    writer.write(rec, repeat=isinstance(spec, DuplicateId))
-
-
 def run_local(est, items: Iterable[Item], writer: ResultsWriter, advance: Callable[[], None]) -> None:
     """Estimate the items one after the other in this process."""
     for pid, spec in items:
-        write_item(writer, pid, spec, estimate_item(est, pid, spec))
+        writer.write(estimate_item(est, pid, spec), repeat=isinstance(spec, DuplicateId))
         advance()
 
 

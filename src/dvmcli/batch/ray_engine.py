@@ -18,7 +18,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import Item, ResultsWriter, estimate_item, write_item
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -109,6 +109,6 @@ def run_ray(
             if isinstance(spec, InputError)
             else json.loads(str(next(rows)["result"]))
         )
-        write_item(writer, pid, spec, rec)
+        writer.write(rec, repeat=isinstance(spec, DuplicateId))
         advance()
     next(rows, None)  # let the dataset's iterator finish while Ray is still up

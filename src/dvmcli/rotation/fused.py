@@ -17,12 +17,13 @@ query-camera coordinates.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 
+from dvmcli.geometry import geodesic_angle_deg
 from dvmcli.rotation import ROTATIONS, RotationEstimate
 
 __all__ = ["FusedRotation", "FusionConfig", "fuse"]
@@ -37,8 +38,9 @@ class FusionConfig:
     network_confidence_scale: float = 0.5  # the network's confidence is scaled by this (it is coarse)
 
 
-def _angle_deg(R: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+def _network_angle_deg(R: np.ndarray) -> float:
+    R = torch.as_tensor(R, dtype=torch.float64)
+    return float(geodesic_angle_deg(R, torch.eye(3, dtype=torch.float64)))
 
 
 def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: FusionConfig) -> RotationEstimate:
@@ -46,7 +48,7 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
     if matched.confidence >= cfg.matcher_confidence:
         return RotationEstimate(matched.delta_R, matched.confidence, matched.warnings, "matching")
     use_network = network is not None and cfg.network_min_angle_deg is not None
-    if use_network and _angle_deg(network.delta_R) >= cfg.network_min_angle_deg:
+    if use_network and _network_angle_deg(network.delta_R) >= cfg.network_min_angle_deg:
         return RotationEstimate(
             network.delta_R,
             network.confidence * cfg.network_confidence_scale,
