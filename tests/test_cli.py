@@ -78,7 +78,9 @@ def test_default_K_is_reported():
     assert r.exit_code == 0
     d = json.loads(r.stdout)
     assert any("no K" in w for w in d["warnings"])
-    assert d["K"][0][0] == 320 and d["bbox"]["source"] == "full-image"
+    assert d["K"][0][0] == 320 and d["model"]["detector"] == "lite"
+    # The reference is used whole, and no proposal resembles it clearly better than the whole query.
+    assert d["bbox"]["source"] == "full-image" and any("the whole query was used" in w for w in d["warnings"])
 
 
 def _pairs(tmp_path, extra_lines=()):
@@ -161,7 +163,7 @@ def test_info():
         (["--ref-bbox", "-100,-100,-50,-50"], "outside"),
         (["--prompt", "  "], "prompt is empty"),
         (["--rotation", "nope"], "valid names: dvmnet, fused, matching"),
-        (["--detector", "nope"], "valid names: full-image, given"),
+        (["--detector", "nope"], "valid names: foundation, full-image, given, lite"),
         (["--rotation", "dvmnet", "--weights", "missing.safetensors"], "not found"),
         (["--ref-depth", "-1"], "positive"),
         (["--ref-rotation", "nope.json"], "not found"),

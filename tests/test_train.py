@@ -179,13 +179,14 @@ def test_surface_points_follow_the_crop_rotation(data, roll):
         vis = P[:, 6] > 0
         assert 0.15 < vis.mean() < 0.95  # about the front half of a closed surface
         # Visible reference points project onto the reference mask (within a pixel: at 64 px the
-        # thin parts of a mesh are a pixel or two wide, and the crop is resampled).
+        # thin parts of a mesh are a pixel or two wide, and the crop is resampled). Not all of them:
+        # a quarter of the views have an occluder, which hides part of the object from its mask.
         from scipy.ndimage import binary_dilation
 
         uv = (P[vis, :2] / (4 / 3) * 32 + 32).astype(int).clip(0, 63)
         mask = binary_dilation(b["ref_mask"][i].numpy() > 0.5)
         on = mask[uv[:, 1], uv[:, 0]]
-        assert on.mean() > 0.9
+        assert on.mean() > 0.85
 
 
 def test_train_with_surface_losses(tmp_path, data):

@@ -117,6 +117,15 @@ def _image(x: ImageLike, what: str) -> tuple[np.ndarray, str]:
     return load_image(x), str(x)
 
 
+# Which detector takes which option, and the flag that sets it (an option a detector ignores is an error).
+DETECTOR_OPTIONS = {
+    "lite": frozenset({"ranking", "weights"}),
+    "foundation": frozenset({"ranking", "proposals", "ranker"}),
+}
+OPTION_FLAGS = {"ranking": "--ranking", "weights": "--detector-weights", "proposals": "--proposal-model",
+                "ranker": "--ranker-model"}  # fmt: skip
+
+
 class Estimator:
     """Detect, crop, estimate rotation and translation for (reference, query) pairs.
 
@@ -148,14 +157,45 @@ class Estimator:
             config.rotation, weights=config.weights, features=config.features, device=config.device
         )
         est = cls(config, backend)
-        for name in {config.default_detector, config.detector} - {None}:
-            est._detector(name)  # fail early on unknown names
+        est._detector(config.detector or config.default_detector)  # fail early on bad names and options
         return est
 
     def _detector(self, name: str):
         if name not in self._detectors:
-            self._detectors[name] = get_detector(name)
+            c = self.config
+            given = {"ranking": c.detector_ranking, "weights": c.detector_weights,
+                     "proposals": c.proposal_model, "ranker": c.ranker_model}  # fmt: skip
+            given = {k: v for k, v in given.items() if v is not None}
+            if name != (c.detector or c.default_detector):
+                given = {}  # the options belong to the detector the user chose
+            takes = DETECTOR_OPTIONS.get(name, frozenset())
+            stray = sorted(set(given) - takes)
+            if stray:
+                flags = ", ".join(OPTION_FLAGS[k] for k in stray)
+                users = sorted(n for n, t in DETECTOR_OPTIONS.items() if set(stray) <= t)
+                only = ", ".join(users)
+                raise InputError(f"{flags} do(es) not apply to the {name!r} detector (only to: {only})")
+            self._detectors[name] = get_detector(name, **given)
         return self._detectors[name]
+
+    def _reference_box(self, ref_img: np.ndarray, prompt: str | None, warnings: list[str]) -> Detection:
+        """The reference's box when none is given: the whole image, unless a prompt finds the
+        object in a reference that is not an object-centred crop (its box under
+        ``config.ref_centred_area`` of the image)."""
+        h, w = ref_img.shape[:2]
+        full = self._detector("full-image")(ref_img)
+        name = self.config.detector or self.config.default_detector
+        if prompt is None or self.config.ref_detection == "never" or name in ("given", "full-image"):
+            return full
+        det = self._detector(name)(ref_img, prompt=prompt)
+        x0, y0, x1, y1 = det.xyxy
+        if det.source != "detector" or (x1 - x0) * (y1 - y0) >= self.config.ref_centred_area * w * h:
+            return full
+        warnings.append(
+            f"no ref_bbox: the detector found the object in the reference from the prompt "
+            f"({', '.join(f'{v:.0f}' for v in det.xyxy)})"
+        )
+        return Detection(det.xyxy, det.score, None, "detector")
 
     def __call__(
         self,
@@ -206,19 +246,21 @@ class Estimator:
         if ref_depth is not None and not (np.isfinite(ref_depth) and ref_depth > 0):
             raise InputError(f"ref_depth must be a positive number, got {ref_depth}")
 
-        # Detection: the query box, then the reference box.
+        # Detection: the reference box first, since a detector ranks query proposals against it.
         td = time.perf_counter()
+        if ref_bbox is not None:
+            rbox_xyxy = check_box_in_image(parse_box(ref_bbox, "ref_bbox"), rw, rh, "ref_bbox")
+            rbox = Detection(rbox_xyxy, 1.0, None, "given")
+        else:
+            rbox = self._reference_box(ref_img, prompt, warnings)
         if bbox is not None:
             detector = "given"
             box = self._detector(detector)(q_img, box=parse_box(bbox, "bbox"))
         else:
             detector = self.config.detector or self.config.default_detector
-            box = self._detector(detector)(q_img, prompt=prompt, reference=ref_img)
-        if ref_bbox is not None:
-            rbox_xyxy = check_box_in_image(parse_box(ref_bbox, "ref_bbox"), rw, rh, "ref_bbox")
-            rbox = Detection(rbox_xyxy, 1.0, None, "given")
-        else:
-            rbox = self._detector("full-image")(ref_img)
+            ref_xyxy = None if rbox.source == "full-image" else rbox.xyxy
+            box = self._detector(detector)(q_img, prompt=prompt, reference=ref_img, reference_box=ref_xyxy)
+            warnings.extend(box.warnings)
         detect_ms = (time.perf_counter() - td) * 1e3
         if box.source == "full-image":
             warnings.append("no query box: the whole query image was used as the object crop")

@@ -40,7 +40,44 @@ def estimation_options(f):
         click.option(
             "--detector",
             default=None,
-            help="Detector backend (default: 'given' with --bbox, else full-image).",
+            help="Detector backend: lite (the default without --bbox), foundation, full-image, given.",
+        ),
+        click.option(
+            "--ranking",
+            type=click.Choice(["both", "prompt", "reference"]),
+            default=None,
+            expose_value=False,
+            callback=_store_meta,
+            help="Lite detector ranking (default both): prompt + objectness, reference features, or both.",
+        ),
+        click.option(
+            "--detector-weights",
+            default=None,
+            expose_value=False,
+            callback=_store_meta,
+            help="Lite detector weights: path or bundled name (default detector-lite).",
+        ),
+        click.option(
+            "--detect-ref",
+            is_flag=True,
+            default=False,
+            expose_value=False,
+            callback=_store_meta,
+            help="Without --ref-bbox, find the object in the reference too (from the prompt).",
+        ),
+        click.option(
+            "--proposal-model",
+            default=None,
+            expose_value=False,
+            callback=_store_meta,
+            help="Foundation detector: a local OWLv2 or GroundingDINO folder (transformers).",
+        ),
+        click.option(
+            "--ranker-model",
+            default=None,
+            expose_value=False,
+            callback=_store_meta,
+            help="Foundation detector: a local DINOv2 folder or facebookresearch .pth for re-ranking.",
         ),
         click.option(
             "--rotation",
@@ -66,12 +103,22 @@ def estimation_options(f):
     return f
 
 
+def _store_meta(ctx: click.Context, param: click.Parameter, value):
+    """Keep an option shared by every estimating command in the context, not in each signature."""
+    ctx.meta[f"dvm.{param.name}"] = value
+    return value
+
+
 def _estimator(weights, detector, rotation, device, no_timings=False, features=None):
     from dvmcli.api import Estimator
 
+    meta = click.get_current_context().meta
     return Estimator.from_pretrained(
         weights=weights, rotation=rotation, detector=detector, device=device, record_timings=not no_timings,
-        features=features,
+        features=features, detector_ranking=meta.get("dvm.ranking"),
+        detector_weights=meta.get("dvm.detector_weights"), proposal_model=meta.get("dvm.proposal_model"),
+        ranker_model=meta.get("dvm.ranker_model"),
+        ref_detection="auto" if meta.get("dvm.detect_ref") else "never",
     )  # fmt: skip
 
 
@@ -314,7 +361,9 @@ def merge(inputs, output, pairs) -> None:
 @click.argument("result", type=click.Path(path_type=Path, dir_okay=False, exists=True))
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
               help="PNG (one result) or folder (several). Default: beside RESULT.")  # fmt: skip
-def viz(result: Path, output: Path | None) -> None:
+@click.option("--proposals", is_flag=True,
+              help="Also draw the detector's other proposals faintly, with their scores.")  # fmt: skip
+def viz(result: Path, output: Path | None, proposals: bool) -> None:
     """Draw overlays (box, axes, reference) from a result .json or .jsonl."""
     from dvmcli.batch import safe_name
     from dvmcli.io.results import load_results
@@ -326,7 +375,7 @@ def viz(result: Path, output: Path | None) -> None:
     base = result.resolve().parent
     if len(results) == 1 and (output is None or output.suffix.lower() == ".png"):
         out = output or result.with_suffix(".png")
-        save_png(out, render_result(results[0], base))
+        save_png(out, render_result(results[0], base, proposals))
         _console().print(f"wrote {out}")
         return
     folder = output or result.with_suffix("")
@@ -334,7 +383,7 @@ def viz(result: Path, output: Path | None) -> None:
         raise InputError(f"{len(results)} results: give a folder, not a PNG file, with -o")
     n = 0
     for r in results:
-        save_png(folder / f"{safe_name(str(r['id']))}.png", render_result(r, base))
+        save_png(folder / f"{safe_name(str(r['id']))}.png", render_result(r, base, proposals))
         n += 1
     _console().print(f"wrote {n} overlays to {folder}")
 
@@ -369,12 +418,14 @@ def viz(result: Path, output: Path | None) -> None:
     "--symmetric", type=click.Choice(["ignore", "exclude", "aware"]), default="ignore", show_default=True
 )
 @click.option("--no-boxes", is_flag=True, help="Drop the pairs' query boxes, so the detector runs.")
+@click.option("--compare-boxes", is_flag=True,
+              help="Run with the pairs' query boxes and with detected ones; report both.")  # fmt: skip
 @click.option("--limit", type=click.IntRange(1), default=None, help="Only the first N pairs.")
 @click.option("--name", default=None, help="Label of the method in the report.")
 @estimation_options
 def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, plot, save_results, num_pairs,
-             seed, symmetric, no_boxes, limit, name, weights, detector, rotation, features, device,
-             no_timings) -> None:  # fmt: skip
+             seed, symmetric, no_boxes, compare_boxes, limit, name, weights, detector, rotation, features,
+             device, no_timings) -> None:  # fmt: skip
     """Score the estimator (or given results) against ground truth, beside the identity baseline."""
     from dvmcli.eval.datasets import bop_pairs, load_gt, multiview_pairs
     from dvmcli.eval.metrics import score
@@ -406,7 +457,17 @@ def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, p
         rows = rows[:limit]
         keep = {str(r.get("id")) for r in rows}
         gts = [g for g in gts if str(g["id"]) in keep]
-    if no_boxes:
+    if compare_boxes and (no_boxes or results is not None):
+        raise click.UsageError("--compare-boxes runs the estimator twice itself: drop --no-boxes / --results")
+    if compare_boxes and not all("bbox" in r for r in rows):
+        raise InputError("--compare-boxes needs a query 'bbox' in every pair")
+    gt_rep = None
+    if compare_boxes:
+        est = _estimator(weights, detector, rotation, device, no_timings, features)
+        with _progress() as progress:
+            task = progress.add_task("eval, given boxes", total=len(rows))
+            gt_rep = score(run_pairs(est, rows, base, lambda: progress.advance(task)), gts, symmetric)
+    if no_boxes or compare_boxes:
         rows = [{k: v for k, v in r.items() if k != "bbox"} for r in rows]
     if results is not None:
         res = load_results(results)
@@ -424,6 +485,8 @@ def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, p
     rep = score(res, gts, symmetric)
     rep["name"] = label
     rep["source"] = str(pairs or bop or multiview)
+    if gt_rep is not None:
+        rep["given_boxes"] = {k: gt_rep[k] for k in ("method", "translation_direction_deg", "by_true_angle")}
     write_report(rep, output)
     if plot is not None:
         plot_histogram(rep, plot)
@@ -447,7 +510,29 @@ def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, p
                 f"{m['acc30']:.2f}",
             )
     _console().print(t)
+    if gt_rep is not None or rep.get("detection"):
+        _print_boxes(rep, gt_rep)
     _console().print(f"wrote {output}" + (f" and {plot}" if plot else ""))
+
+
+def _print_boxes(rep: dict, gt_rep: dict | None) -> None:
+    from rich.table import Table
+
+    t = Table(title="detected boxes" + (" vs the given ones" if gt_rep else ""))
+    for col in ("boxes", "hit rate (IoU>=0.5)", "mean IoU", "t direction deg", "rotation mean deg", "median"):
+        t.add_column(col)
+    det = rep.get("detection") or {}
+
+    def row(label, r, d):
+        td = r.get("translation_direction_deg") or {}
+        t.add_row(label, f"{d['hit_rate@0.5']:.3f}" if d else "-", f"{d['mean_iou']:.3f}" if d else "-",
+                  f"{td['mean_deg']:.2f}" if td else "-", f"{r['method']['mean_deg']:.1f}",
+                  f"{r['method']['median_deg']:.1f}")  # fmt: skip
+
+    row("detected", rep, det)
+    if gt_rep is not None:
+        row("given", gt_rep, None)
+    _console().print(t)
 
 
 def _eval_references(folder: Path, max_refs: int, n: int, seed: int, output: Path, name, est) -> None:
@@ -615,6 +700,58 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
     _console().print(f"trained to step {summary['steps']}; weights in {summary['out']}/model.safetensors")
 
 
+# ---------------------------------------------------------- train-detector
+@cli.command(name="train-detector")
+@click.argument("scenes", nargs=-1, required=True,
+                type=click.Path(path_type=Path, file_okay=False, exists=True))  # fmt: skip
+@click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="Weights file to write (.safetensors).")  # fmt: skip
+@click.option("--steps", type=click.IntRange(0), default=5000, show_default=True,
+              help="Head training steps; 0 keeps the head of --init and refits the rankers.")  # fmt: skip
+@click.option("--batch", type=click.IntRange(1), default=16, show_default=True)
+@click.option("--lr", type=click.FloatRange(0, min_open=True), default=2e-3, show_default=True)
+@click.option("--time-budget", type=click.FloatRange(0, min_open=True), default=None,
+              help="Stop the head's training after this many seconds.")  # fmt: skip
+@click.option("--rank-pairs", type=click.IntRange(1), default=1500, show_default=True,
+              help="Scene pairs whose proposals fit the rankers.")  # fmt: skip
+@click.option("--app-steps", type=click.IntRange(0), default=1500, show_default=True,
+              help="Appearance-head steps; 0 keeps the one of --init.")  # fmt: skip
+@click.option("--app-pairs", type=click.IntRange(1), default=4000, show_default=True,
+              help="Scene pairs the appearance head learns from.")  # fmt: skip
+@click.option("--init", default=None, help="Start from these lite-detector weights (path or bundled name).")
+@click.option("--cache", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Cache file of the head's inputs: read if it exists, else written.")  # fmt: skip
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
+              help="torch threads; 0: default.")  # fmt: skip
+def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs, init,
+                   cache, seed, threads) -> None:  # fmt: skip
+    """Train the lite detector (proposal head, appearance head, rankers) on `dvm synth --scenes` folders."""
+    import torch
+
+    from dvmcli.train.detector import train_lite_detector
+
+    if output.suffix != ".safetensors":
+        raise InputError(f"--output must be a .safetensors file, got {output}")
+    if threads:
+        torch.set_num_threads(threads)
+    with _progress() as progress:
+        tasks: dict[str, int] = {}
+
+        def tick(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = progress.add_task(stage, total=total)
+            progress.update(tasks[stage], completed=done)
+
+        try:
+            summary = train_lite_detector(list(scenes), output, steps, batch, lr, time_budget, rank_pairs,
+                                          seed, init, cache, app_steps, app_pairs, tick)  # fmt: skip
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+    _console().print(json.dumps(summary, indent=1))
+    _console().print(f"wrote {output}")
+
+
 # ------------------------------------------------------------------- bench
 @cli.command()
 @click.option(
@@ -627,13 +764,24 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
     "--config", "model_config", default=None, help="Time a randomly initialised DVMNet config instead."
 )
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-@click.option("--engine", type=click.Choice(["pair", "ray"]), default="pair", show_default=True,
-              help="pair: time one pair; ray: batch pairs/s locally and on 1 and 2 Ray actors.")  # fmt: skip
+@click.option("--engine", type=click.Choice(["pair", "ray", "detect"]), default="pair", show_default=True,
+              help="pair: time one pair; ray: batch pairs/s locally and on 1 and 2 Ray actors; "
+                   "detect: the detector on a 640x480 query.")  # fmt: skip
 @click.option("--pairs", "n_pairs", type=click.IntRange(1), default=240, show_default=True,
               help="--engine ray: pairs to run (the bundled examples, cycled).")  # fmt: skip
 @estimation_options
 def bench(
-    runs, threads, model_config, as_json, engine, n_pairs, weights, detector, rotation, features, device,
+    runs,
+    threads,
+    model_config,
+    as_json,
+    engine,
+    n_pairs,
+    weights,
+    detector,
+    rotation,
+    features,
+    device,
     no_timings,
 ) -> None:
     """Time one pair: the rotation backend alone and the whole estimate (bundled duck example).
@@ -667,7 +815,22 @@ def bench(
     if not example.is_dir():
         raise InputError(f"bundled example not found: {example}")
     ref, query = load_image(example / "ref.png"), load_image(example / "query.png")
-    if model_config is not None:
+    if engine == "detect":
+        import cv2
+
+        est = _estimator(weights, detector, rotation, device, no_timings, features)
+        name = detector or est.config.default_detector
+        det = est._detector(name)
+        big = cv2.resize(query, (640, 480), interpolation=cv2.INTER_LINEAR)
+
+        def step():
+            if hasattr(det, "clear_cache"):
+                det.clear_cache()  # time the reference's features too, as a single estimate pays them
+            det(big, prompt="yellow duck", reference=ref, reference_box=(114, 44, 237, 172))
+
+        label = f"{name} detector, 640x480 query (the duck example upscaled), reference box given"
+        full = None
+    elif model_config is not None:
         from dvmcli.rotation.network import CONFIGS, DVMNet, normalise_images
 
         if model_config not in CONFIGS:
@@ -709,8 +872,9 @@ def bench(
         return out
 
     rot = timed(step)
+    key = "detect" if engine == "detect" else "rotation"
     res = {"what": label, "threads": torch.get_num_threads(), "runs": runs,
-           "rotation_ms_median": statistics.median(rot), "rotation_ms_min": min(rot)}  # fmt: skip
+           f"{key}_ms_median": statistics.median(rot), f"{key}_ms_min": min(rot)}  # fmt: skip
     if full is not None:
         tot = timed(full)
         res.update(total_ms_median=statistics.median(tot), total_ms_min=min(tot))
@@ -733,6 +897,7 @@ def info(as_json: bool) -> None:
     import torch
 
     from dvmcli.detect import DETECTORS
+    from dvmcli.detect import register_builtin_backends as register_detectors
     from dvmcli.features import EXTRACTORS, MATCHERS
     from dvmcli.features import register_builtin_backends as register_features
     from dvmcli.features.sources import describe_sources
@@ -741,6 +906,7 @@ def info(as_json: bool) -> None:
 
     register_builtin_backends()
     register_features()
+    register_detectors()
 
     data = {
         "dvmcli": __version__,

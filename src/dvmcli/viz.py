@@ -19,6 +19,7 @@ __all__ = ["draw_axes", "draw_overlay", "render_result", "save_png"]
 PANEL_HEIGHT = 480  # both panels are drawn at this height, whatever the input size
 AXIS_COLOURS = ((230, 40, 40), (40, 200, 40), (50, 90, 255))  # RGB for x, y, z
 BOX_COLOUR = (255, 210, 0)
+FAINT = (230, 230, 230)  # other proposals (viz --proposals)
 
 
 def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray | None:
@@ -86,10 +87,13 @@ def _object_axes(panel, K, R, box, thickness) -> None:
 
 def draw_overlay(
     query: np.ndarray, ref: np.ndarray, result: dict,
-    K: np.ndarray | None = None, K_ref: np.ndarray | None = None,
+    K: np.ndarray | None = None, K_ref: np.ndarray | None = None, proposals: bool = False,
 ) -> np.ndarray:  # fmt: skip
     """Side-by-side PNG-ready ``(PANEL_HEIGHT, W, 3)`` uint8 RGB: query with box and
-    axes of ``R_q``, reference with its box and axes of ``R_r``, and a legend."""
+    axes of ``R_q``, reference with its box and axes of ``R_r``, and a legend.
+
+    ``proposals``: also draw the detector's other proposals (``bbox.proposals``)
+    faintly, with their scores, under the winner's bold box."""
     K = np.asarray(result.get("K") if K is None else K, dtype=np.float64)
     K_ref = np.asarray(result.get("K_ref") if K_ref is None else K_ref, dtype=np.float64)
     dR = np.asarray(result["rotation"]["matrix"], dtype=np.float64)
@@ -98,6 +102,13 @@ def draw_overlay(
     qp, Kq, sq = _panel(query, K)
     rp, Kr, sr = _panel(ref, K_ref)
     th = 3
+    if proposals:
+        faint = qp.copy()
+        for prop in result["bbox"].get("proposals", [])[1:]:
+            b = [v * sq for v in prop["xyxy"]]
+            cv2.rectangle(faint, _pt((b[0], b[1])), _pt((b[2] - 1, b[3] - 1)), FAINT, 1, cv2.LINE_AA)
+            _text(faint, f"{prop['score']:.2f}", _pt((b[0] + 2, b[1] + 12)), 0.4, FAINT)
+        qp[:] = cv2.addWeighted(faint, 0.6, qp, 0.4, 0)
     for panel, Kp, s, box, R in ((qp, Kq, sq, result["bbox"]["xyxy"], dR @ R_r),
                                  (rp, Kr, sr, result["ref_bbox"]["xyxy"], R_r)):  # fmt: skip
         b = [v * s for v in box]
@@ -132,9 +143,9 @@ def save_png(path: str | Path, rgb: np.ndarray) -> None:
     atomic_write_bytes(path, buf.tobytes())
 
 
-def render_result(result: dict, base_dir: Path | None = None) -> np.ndarray:
+def render_result(result: dict, base_dir: Path | None = None, proposals: bool = False) -> np.ndarray:
     """Load a result's images (paths relative to ``base_dir`` if not found as
-    given) and draw its overlay."""
+    given) and draw its overlay (``proposals``: see :func:`draw_overlay`)."""
     from dvmcli.errors import InputError
     from dvmcli.io.images import load_image
 
@@ -149,4 +160,5 @@ def render_result(result: dict, base_dir: Path | None = None) -> np.ndarray:
     for key in ("rotation", "bbox", "ref_bbox", "K", "K_ref"):
         if key not in result:
             raise InputError(f"result {result.get('id')!r} lacks '{key}'; cannot draw it")
-    return draw_overlay(load_image(find(result["query"])), load_image(find(result["ref"])), result)
+    query, ref = load_image(find(result["query"])), load_image(find(result["ref"]))
+    return draw_overlay(query, ref, result, proposals=proposals)

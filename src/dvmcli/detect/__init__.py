@@ -1,9 +1,13 @@
 """Object detection in the query (and reference) image: a registry of backends.
 
-A detector is called as ``detector(image, prompt=..., reference=...)`` with
-``image`` ``(H, W, 3)`` uint8 RGB and returns a :class:`Detection` in that
-image's pixels. Add a backend by decorating a factory with
-``@DETECTORS.register("name")``.
+A detector is called as ``detector(image, prompt=..., reference=...,
+reference_box=...)`` with ``image`` ``(H, W, 3)`` uint8 RGB (the reference
+too, with its object box or None for an object-centred crop) and returns a
+:class:`Detection` in that image's pixels. Built-in backends: ``given``,
+``full-image``, ``lite`` (:mod:`dvmcli.detect.lite`, the default) and
+``foundation`` (:mod:`dvmcli.detect.foundation`: OWLv2 / GroundingDINO and
+DINOv2 from local files). Add a
+backend by decorating a factory with ``@DETECTORS.register("name")``.
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ import numpy as np
 from dvmcli.errors import InputError
 from dvmcli.registry import Registry
 
-__all__ = ["DETECTORS", "Detection", "Detector", "check_box_in_image", "get_detector"]
+__all__ = [
+    "DETECTORS", "Detection", "Detector", "check_box_in_image", "get_detector", "register_builtin_backends",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -27,14 +33,19 @@ class Detection:
     score: float  # detector confidence in [0, 1] (1 for a given box)
     similarity: float | None  # cosine similarity to the reference, if re-ranked
     source: str  # "given" | "detector" | "full-image" (CONTRACT.md)
+    proposals: tuple[dict, ...] = ()  # ranked candidates {"xyxy", "score", "similarity"}, best first
+    warnings: tuple[str, ...] = ()  # what the detector could not do (ungrounded prompt words, ...)
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "xyxy": [float(v) for v in self.xyxy],
             "score": float(self.score),
             "similarity": None if self.similarity is None else float(self.similarity),
             "source": self.source,
         }
+        if self.proposals:
+            d["proposals"] = [dict(p) for p in self.proposals]
+        return d
 
 
 class Detector(Protocol):
@@ -46,6 +57,7 @@ class Detector(Protocol):
         prompt: str | None = None,
         reference: np.ndarray | None = None,
         box: tuple[float, float, float, float] | None = None,
+        reference_box: tuple[float, float, float, float] | None = None,
     ) -> Detection: ...
 
 
@@ -67,7 +79,7 @@ class GivenBox:
 
     name = "given"
 
-    def __call__(self, image, prompt=None, reference=None, box=None) -> Detection:
+    def __call__(self, image, prompt=None, reference=None, box=None, reference_box=None) -> Detection:
         if box is None:
             raise InputError("detector 'given' needs a box (--bbox x0,y0,x1,y1 or 'bbox' in the pairs file)")
         h, w = image.shape[:2]
@@ -80,11 +92,17 @@ class FullImage:
 
     name = "full-image"
 
-    def __call__(self, image, prompt=None, reference=None, box=None) -> Detection:
+    def __call__(self, image, prompt=None, reference=None, box=None, reference_box=None) -> Detection:
         h, w = image.shape[:2]
         return Detection((0.0, 0.0, float(w), float(h)), 1.0, None, "full-image")
 
 
-def get_detector(name: str) -> Detector:
+def register_builtin_backends() -> None:
+    """Import the learned backends so that they register themselves (torch, weights: on demand)."""
+    from dvmcli.detect import foundation, lite  # noqa: F401
+
+
+def get_detector(name: str, **kwargs) -> Detector:
     """Instantiate the detector registered as ``name`` (ValueError lists valid names)."""
-    return DETECTORS.create(name)
+    register_builtin_backends()
+    return DETECTORS.create(name, **kwargs)

@@ -86,6 +86,19 @@ class XFeatExtractor:
         out = self.model.detectAndCompute(_to_tensor(image))[0]
         return _features(out["keypoints"], out["descriptors"], out["scores"], image, self.name)
 
+    def maps(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw network maps of a batch, for heads trained on top of XFeat.
+
+        ``images`` ``(B, 3, H, W)`` float in [0, 1], H and W multiples of 32.
+        Returns L2-normalised descriptors ``(B, 64, H/8, W/8)`` and the
+        reliability map ``(B, 1, H/8, W/8)``. Runs with autograd as the caller
+        chooses (the detector calls it under ``inference_mode``).
+        """
+        if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] % 32 or images.shape[3] % 32:
+            raise InputError(f"xfeat maps: expected (B, 3, 32k, 32m) images, got {tuple(images.shape)}")
+        feats, _, reliability = self.model.net(images)
+        return F.normalize(feats.float(), dim=1), reliability.float()
+
     @torch.inference_mode()
     def dense(self, image: np.ndarray) -> DenseFeatures:
         """The 1/8-resolution descriptor map; the image is resized to multiples of 32 first."""

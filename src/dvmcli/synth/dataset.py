@@ -7,6 +7,8 @@ Layout of ``OUT_DIR``::
     views/<obj>/NNN.png  rendered view;  views/<obj>/NNN_mask.png  object mask
     pairs.jsonl, gt.jsonl  CONTRACT pairs (views of one object) and their truth
     scenes.jsonl, scenes/NNNN.png  cluttered scenes for the detector (boxes, prompts)
+    scenes/NNNN_labels.png  instance masks (i + 1: target i; 100 + j: other objects; 0: none)
+    scene_pairs.jsonl, scene_gt.jsonl  a view of each target -> its scene (detector pairs)
     assets/              normalised meshes and textures (a cache)
 
 Views follow a camera orbit around each object, as in CO3D captures: the
@@ -32,8 +34,8 @@ from dvmcli.synth.assets import MeshAsset, named_meshes, object_split, procedura
 from dvmcli.synth.render import Light, Renderer
 
 __all__ = [
-    "SynthConfig", "colour_name", "composite", "make_backgrounds", "make_textures", "mask_box",
-    "photo_sources", "rot_x", "rot_y", "rot_z", "synthesise",
+    "SynthConfig", "colour_name", "composite", "make_backgrounds", "make_scene_pairs", "make_textures",
+    "mask_box", "photo_sources", "rot_x", "rot_y", "rot_z", "synthesise",
 ]  # fmt: skip
 
 BASIC_COLOURS = {  # name -> RGB in [0, 1]; a small table users say in prompts
@@ -285,6 +287,7 @@ class _Worker:
             assets["distractors"],
         )
         self.r = Renderer()
+        self.photos = photo_sources()
 
     def appearance(self, rng: np.random.Generator, asset: MeshAsset) -> dict:
         if asset.texture is not None and rng.uniform() < 0.8:
@@ -296,11 +299,15 @@ class _Worker:
         base = np.clip(np.asarray(BASIC_COLOURS[name]) + rng.normal(0, 0.05, 3), 0, 1)
         return {"texture": None, "rgba": (*base.tolist(), 1.0), "colour": str(name)}
 
+    def look(self, index: int) -> dict:
+        """The appearance of object ``index``: the same in its views and in every scene."""
+        return self.appearance(np.random.default_rng([self.cfg.seed, 4, index]), self.objects[index])
+
     def views(self, task: int) -> list[dict]:
         cfg, size = self.cfg, self.cfg.size
         rng = np.random.default_rng([cfg.seed, 1, task])
         asset = self.objects[task]
-        look = self.appearance(rng, asset)
+        look = self.look(task)
         R0 = random_rotation(rng)
         folder = self.out / "views" / asset.name
         folder.mkdir(parents=True, exist_ok=True)
@@ -340,6 +347,9 @@ class _Worker:
         return rows
 
     def scene(self, task: int) -> dict:
+        """A cluttered scene: 2-4 targets of the split (each with its views' appearance),
+        0-2 distractors that are no target, sometimes an occluder, on a procedural or
+        photo background."""
         cfg, size = self.cfg, self.cfg.size * 2
         rng = np.random.default_rng([cfg.seed, 2, task])
         K = random_K(rng, size)
@@ -348,23 +358,42 @@ class _Worker:
         obs, meta = [], []
         for i in picks:
             a = self.objects[int(i)]
-            look = self.appearance(rng, a)
-            t = place(rng, K, size, frac=(0.15, 0.3), offset=0.35)
+            look = self.look(int(i))
+            t = place(rng, K, size, frac=(0.12, 0.45), offset=0.35)
             obs.append({"mesh": a.obj_path, "R": random_rotation(rng), "t": t, **look})
             meta.append({"object": a.name, "prompt": prompt_for(a.name, look.get("colour"), a.vertices)})
+        for _ in range(int(rng.integers(0, 3))):
+            d = self.distractors[rng.integers(len(self.distractors))]
+            t = place(rng, K, size, (0.1, 0.3), 0.4)
+            obs.append({"mesh": d.obj_path, "R": random_rotation(rng), "t": t, **self.appearance(rng, d)})
+        if rng.uniform() < 0.3:
+            # A small object in front of a target: a partial occluder.
+            tt = obs[0]["t"]
+            s = rng.uniform(0.6, 0.8)
+            side = rng.uniform(-1, 1, 2) * 0.9 * s
+            d = self.distractors[rng.integers(len(self.distractors))]
+            t = tt * s + np.array([side[0], side[1], 0.0])
+            obs.append({"mesh": d.obj_path, "R": random_rotation(rng), "scale": 0.35, "t": t,
+                        **self.appearance(rng, d)})  # fmt: skip
         rgb, labels = self.r.render(obs, K, size, size, random_light(rng))
-        img = composite(rgb, labels, make_backgrounds(1, size, rng)[0])
+        if self.photos and rng.uniform() < 0.5:
+            photo = self.photos[int(rng.integers(len(self.photos)))]
+            bg = (_photo_texture(rng, photo, size) * 255).astype(np.uint8)
+        else:
+            bg = make_backgrounds(1, size, rng)[0]
+        img = composite(rgb, labels, bg)
         path = self.out / "scenes" / f"{task:04d}.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(img).save(path)
-        # Instance masks: pixel value i + 1 for target i, 0 for background.
-        Image.fromarray((labels + 1).astype(np.uint8)).save(path.with_name(f"{task:04d}_labels.png"))
+        # Instance masks: i + 1 for target i, 100 + j for the other objects, 0 for background.
+        lab = np.where(labels < 0, 0, np.where(labels < len(meta), labels + 1, labels - len(meta) + 100))
+        Image.fromarray(lab.astype(np.uint8)).save(path.with_name(f"{task:04d}_labels.png"))
         targets = []
         for i, m in enumerate(meta):
             box = mask_box(labels == i)
             if box is not None:
                 targets.append({**m, "bbox": box, "mask_value": i + 1, "R": obs[i]["R"].tolist(),
-                                "t": obs[i]["t"].tolist()})  # fmt: skip
+                                "t": obs[i]["t"].tolist(), "pixels": int((labels == i).sum())})  # fmt: skip
         return {
             "id": f"scene-{task:04d}",
             "image": f"scenes/{task:04d}.png",
@@ -430,6 +459,35 @@ def make_pairs(rows: list[dict], cfg: SynthConfig) -> tuple[list[dict], list[dic
     return pairs, gts
 
 
+def make_scene_pairs(rows: list[dict], scenes: list[dict], cfg: SynthConfig, min_pixels: int = 200):
+    """Detector pairs: a view of each scene target as the reference, the scene as the query.
+
+    The query box (``bbox``) is the target's true box, for ``dvm eval --no-boxes``
+    or ``--compare-boxes`` to drop; targets under ``min_pixels`` visible pixels are skipped.
+    """
+    by_obj: dict[str, list[dict]] = {}
+    for r in rows:
+        by_obj.setdefault(r["object"], []).append(r)
+    pairs, gts = [], []
+    for sc in scenes:
+        rng = np.random.default_rng([cfg.seed, 5, int(sc["id"].rsplit("-", 1)[1])])
+        for k, tg in enumerate(sc["targets"]):
+            views = by_obj.get(tg["object"])
+            if not views or tg.get("pixels", min_pixels) < min_pixels:
+                continue
+            a = views[int(rng.integers(len(views)))]
+            pid = f"{sc['id']}-t{k}"
+            R_r, R_q = np.asarray(a["R"]), np.asarray(tg["R"])
+            pairs.append({
+                "id": pid, "ref": a["image"], "query": sc["image"], "prompt": tg["prompt"],
+                "K": sc["K"], "K_ref": a["K"], "bbox": tg["bbox"], "ref_bbox": a["bbox"],
+                "ref_rotation": a["R"], "ref_depth": float(a["t"][2]), "object": tg["object"],
+            })  # fmt: skip
+            gts.append({"id": pid, "R_delta": (R_q @ R_r.T).tolist(), "t_query": tg["t"], "bbox": tg["bbox"],
+                        "object": tg["object"]})  # fmt: skip
+    return pairs, gts
+
+
 def synthesise(out: Path, cfg: SynthConfig, progress=None) -> dict:
     """Render ``cfg`` into ``out``; returns the summary also written to meta.json.
 
@@ -476,6 +534,9 @@ def synthesise(out: Path, cfg: SynthConfig, progress=None) -> dict:
     write("gt.jsonl", gts)
     if cfg.scenes:
         write("scenes.jsonl", scenes)
+        s_pairs, s_gts = make_scene_pairs(rows, scenes, cfg)
+        write("scene_pairs.jsonl", s_pairs)
+        write("scene_gt.jsonl", s_gts)
     wall = time.perf_counter() - t0
     n_img = len(rows) + len(scenes)
     meta = {

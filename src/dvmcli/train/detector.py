@@ -1,0 +1,519 @@
+"""Training the lite detector on `dvm synth --scenes` folders.
+
+Two stages, both on frozen XFeat maps:
+
+1. :func:`cache_scene_inputs` renders nothing: it reads the scenes, makes a
+   zoomed-in crop of each beside the full scene (so objects cover 5-35 cells),
+   and stores the head's inputs and CenterNet targets (objects and their
+   boxes from the instance masks) once, as half floats.
+2. :func:`train_head` fits :class:`~dvmcli.detect.lite.ProposalHead` with
+   CenterNet's losses (penalty-reduced focal loss on the centre heatmap, L1 on
+   offset and log size at the centres) plus binary cross-entropy on the
+   foreground map. :func:`fit_rankers` then runs the detector on scene pairs
+   and fits one logistic regression per ranking of :data:`RANKINGS` (a proposal
+   with IoU >= 0.5 to the target is a positive).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from dvmcli.detect.lite import RANK_FEATURES, RANKINGS, STRIDE, LiteDetector, ProposalHead, head_inputs
+
+__all__ = [
+    "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_rankers", "head_loss", "train_head",
+    "train_lite_detector",
+]  # fmt: skip
+
+
+def centernet_targets(labels: np.ndarray, hc: int, wc: int) -> dict[str, np.ndarray]:
+    """Per-cell targets from an instance-label image ``(H, W)`` (0: background), for a ``(hc, wc)`` grid.
+
+    Returns ``heat (hc, wc)`` (Gaussian bumps, exactly 1 at each centre cell),
+    ``fg (hc, wc)`` (fraction of object pixels), ``centres (K, 2)`` (row, col),
+    ``offset (K, 2)`` (x, y sub-cell fraction) and ``size (K, 2)`` (log w, log h in cells).
+    """
+    H, W = labels.shape
+    sx, sy = wc / W, hc / H
+    heat = np.zeros((hc, wc), np.float32)
+    centres, offsets, sizes = [], [], []
+    yy, xx = np.mgrid[0:hc, 0:wc]
+    for v in np.unique(labels):
+        if v == 0:
+            continue
+        ys, xs = np.nonzero(labels == v)
+        if len(xs) < 12:
+            continue
+        x0, x1, y0, y1 = xs.min() * sx, (xs.max() + 1) * sx, ys.min() * sy, (ys.max() + 1) * sy
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        c, r = min(int(cx), wc - 1), min(int(cy), hc - 1)
+        sigma = max(0.5, max(x1 - x0, y1 - y0) / 6)
+        heat = np.maximum(heat, np.exp(-((xx - c) ** 2 + (yy - r) ** 2) / (2 * sigma**2)))
+        heat[r, c] = 1.0
+        centres.append((r, c))
+        offsets.append((min(max(cx - c, 0.01), 0.99), min(max(cy - r, 0.01), 0.99)))
+        sizes.append((math.log(max(x1 - x0, 0.25)), math.log(max(y1 - y0, 0.25))))
+    fg = cv2.resize((labels > 0).astype(np.float32), (wc, hc), interpolation=cv2.INTER_AREA)
+    return {
+        "heat": heat,
+        "fg": fg,
+        "centres": np.asarray(centres, np.int64).reshape(-1, 2),
+        "offset": np.asarray(offsets, np.float32).reshape(-1, 2),
+        "size": np.asarray(sizes, np.float32).reshape(-1, 2),
+    }
+
+
+def _zoom(rng, img, lab, targets):
+    """A square crop around a random target, 45-80% of the scene's side."""
+    H, W = lab.shape
+    side = int(rng.uniform(0.45, 0.8) * min(H, W))
+    if targets:
+        b = targets[int(rng.integers(len(targets)))]["bbox"]
+        cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+    else:
+        cx, cy = W / 2, H / 2
+    x0 = int(np.clip(cx - side / 2 + rng.uniform(-0.15, 0.15) * side, 0, W - side))
+    y0 = int(np.clip(cy - side / 2 + rng.uniform(-0.15, 0.15) * side, 0, H - side))
+    return img[y0 : y0 + side, x0 : x0 + side], lab[y0 : y0 + side, x0 : x0 + side]
+
+
+@torch.inference_mode()
+def cache_scene_inputs(folders: list[Path], out: Path | None = None, size: int = 320, seed: int = 0,
+                       progress=None) -> dict:  # fmt: skip
+    """Head inputs and targets of every scene (and one zoomed crop of it); also saved to ``out`` if given."""
+    from dvmcli.features import get_extractor
+
+    ext = get_extractor("xfeat")
+    rng = np.random.default_rng(seed)
+    items = []
+    for folder in folders:
+        folder = Path(folder)
+        for line in (folder / "scenes.jsonl").read_text().splitlines():
+            if line.strip():
+                items.append((folder, json.loads(line)))
+    inputs, targets = [], []
+    t0 = time.perf_counter()
+    for n, (folder, sc) in enumerate(items, 1):
+        img = np.asarray(Image.open(folder / sc["image"]).convert("RGB"))
+        lab = np.asarray(Image.open(folder / sc["masks"]))
+        for view in (0, 1):
+            im, lb = (img, lab) if view == 0 else _zoom(rng, img, lab, sc["targets"])
+            work = cv2.resize(im, (size, size), interpolation=cv2.INTER_LINEAR)
+            lb = cv2.resize(lb, (size, size), interpolation=cv2.INTER_NEAREST)
+            x = torch.from_numpy(work).permute(2, 0, 1)[None].float() / 255
+            inp = head_inputs(ext, x)[0]
+            inputs.append(inp.half())
+            targets.append(centernet_targets(lb, size // STRIDE, size // STRIDE))
+        if progress:
+            progress(n, len(items))
+    data = {"inputs": torch.stack(inputs), "targets": targets, "size": size,
+            "scenes": len(items), "wall_s": time.perf_counter() - t0}  # fmt: skip
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        torch.save(data, out)
+    return data
+
+
+def _warmup(steps: int) -> float:
+    """OneCycle's warm-up share: 5%, but at least two steps (it divides by the warm-up length)."""
+    return min(0.5, max(0.05, 2.5 / max(steps, 1)))
+
+
+def head_loss(out: torch.Tensor, targets: list[dict]) -> tuple[torch.Tensor, dict]:
+    """CenterNet losses on a batch: ``out`` ``(B, 6, h, w)``, one target dict per item."""
+    B = out.shape[0]
+    heat_gt = torch.stack([torch.from_numpy(t["heat"]) for t in targets])
+    fg_gt = torch.stack([torch.from_numpy(t["fg"]) for t in targets])
+    p = torch.sigmoid(out[:, 0]).clamp(1e-4, 1 - 1e-4)
+    pos = heat_gt >= 1.0
+    n_pos = max(int(pos.sum()), 1)
+    focal = (
+        -(torch.log(p) * (1 - p) ** 2 * pos).sum()
+        - (torch.log(1 - p) * p**2 * (1 - heat_gt) ** 4 * ~pos).sum()
+    )
+    focal = focal / n_pos
+    off_l, size_l = out.new_zeros(()), out.new_zeros(())
+    for b, t in enumerate(targets):
+        if len(t["centres"]) == 0:
+            continue
+        r, c = torch.from_numpy(t["centres"][:, 0]), torch.from_numpy(t["centres"][:, 1])
+        off = torch.sigmoid(out[b, 1:3, r, c]).T
+        off_l = off_l + F.l1_loss(off, torch.from_numpy(t["offset"]), reduction="sum")
+        size_l = size_l + F.l1_loss(out[b, 3:5, r, c].T, torch.from_numpy(t["size"]), reduction="sum")
+    off_l, size_l = off_l / n_pos, size_l / n_pos
+    fg_l = F.binary_cross_entropy_with_logits(out[:, 5], fg_gt)
+    loss = focal + off_l + 0.5 * size_l + fg_l
+    parts = {
+        k: float(v.detach()) for k, v in (("focal", focal), ("offset", off_l), ("size", size_l), ("fg", fg_l))
+    }
+    parts["B"] = B
+    return loss, parts
+
+
+def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed: int = 0,
+               init: ProposalHead | None = None, val_share: float = 0.05, progress=None,
+               time_budget_s: float | None = None) -> tuple[ProposalHead, dict]:  # fmt: skip
+    """Fit a ProposalHead on cached inputs; returns it and a log with held-out losses."""
+    torch.manual_seed(seed)
+    head = init or ProposalHead()
+    X, T = cache["inputs"], cache["targets"]
+    n = len(T)
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(n)
+    n_val = max(1, int(n * val_share))
+    val_idx, tr_idx = perm[:n_val], perm[n_val:]
+    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    log = {"train": [], "val": []}
+    t0 = time.perf_counter()
+
+    def evaluate():
+        head.eval()
+        tot, k = {}, 0
+        with torch.no_grad():
+            for i in range(0, len(val_idx), 64):
+                idx = val_idx[i : i + 64]
+                _, parts = head_loss(head(X[idx].float()), [T[j] for j in idx])
+                for key, v in parts.items():
+                    tot[key] = tot.get(key, 0.0) + v * len(idx)
+                k += len(idx)
+        head.train()
+        return {key: v / k for key, v in tot.items() if key != "B"}
+
+    head.train()
+    done = 0
+    best = None
+    for step in range(steps):
+        idx = rng.choice(tr_idx, batch, replace=False)
+        loss, parts = head_loss(head(X[idx].float()), [T[j] for j in idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        done = step + 1
+        if step % 50 == 0:
+            log["train"].append({"step": step, "loss": float(loss.detach()), **parts})
+        last = step + 1 == steps or bool(time_budget_s and time.perf_counter() - t0 > time_budget_s)
+        if (step + 1) % 500 == 0 or last:
+            rec = {"step": step + 1, "wall_s": time.perf_counter() - t0, **evaluate()}
+            log["val"].append(rec)
+            total = rec["focal"] + rec["offset"] + 0.5 * rec["size"] + rec["fg"]
+            if best is None or total < best[0]:
+                best = (total, step + 1, {k: v.detach().clone() for k, v in head.state_dict().items()})
+        if progress:
+            progress(step + 1, steps, float(loss.detach()))
+        if last:
+            break
+    # The held-out loss rises once the head overfits: keep its best evaluation.
+    if best is not None:
+        head.load_state_dict(best[2])
+        log["best_step"] = best[1]
+    head.eval()
+    log["steps"], log["wall_s"] = done, time.perf_counter() - t0
+    return head, log
+
+
+def _iou(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    u = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / u if u > 0 else 0.0
+
+
+def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None, progress=None):
+    """Ranking inputs and labels (IoU >= 0.5) of every proposal on a folder's scene pairs."""
+    folder = Path(folder)
+    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = rows[:limit] if limit else rows
+    feats, labels, groups = [], [], []
+    for n, r in enumerate(rows):
+        q = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
+        ref = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        boxes, f, _ = det.proposals(q, r.get("prompt"), ref, r.get("ref_bbox"))
+        if not len(boxes):
+            continue
+        feats.append(f)
+        labels.append(np.array([_iou(b, r["bbox"]) >= 0.5 for b in boxes], np.float64))
+        groups.append(np.full(len(boxes), n))
+        if progress:
+            progress(n + 1, len(rows))
+    return np.concatenate(feats), np.concatenate(labels), np.concatenate(groups)
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> tuple[np.ndarray, float]:
+    """Weights and bias of an L2-regularised logistic regression (L-BFGS)."""
+    Xt, yt = torch.as_tensor(X, dtype=torch.float64), torch.as_tensor(y, dtype=torch.float64)
+    w = torch.zeros(X.shape[1], dtype=torch.float64, requires_grad=True)
+    b = torch.zeros((), dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=500, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = F.binary_cross_entropy_with_logits(Xt @ w + b, yt) + l2 * (w * w).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return w.detach().numpy(), float(b.detach())
+
+
+def fit_rankers(X: np.ndarray, y: np.ndarray) -> dict[str, torch.Tensor]:
+    """One logistic regression per ranking (zero weight on the features it does not use)."""
+    out = {}
+    for name, used in RANKINGS.items():
+        cols = [RANK_FEATURES.index(f) for f in used]
+        w_sub, b = fit_logistic(X[:, cols], y)
+        w = np.zeros(len(RANK_FEATURES))
+        w[cols] = w_sub
+        out[f"{name}.w"] = torch.tensor(w, dtype=torch.float32)
+        out[f"{name}.b"] = torch.tensor(b, dtype=torch.float32)
+    return out
+
+
+def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch: int = 16,
+                        lr: float = 2e-3, time_budget_s: float | None = None, rank_pairs: int = 1500,
+                        seed: int = 0, init: str | None = None, cache: Path | None = None,
+                        app_steps: int = 1500, app_pairs: int = 4000, progress=None) -> dict:  # fmt: skip
+    """The lite detector's three parts on `dvm synth --scenes` folders, into one safetensors file.
+
+    1. The proposal head: ``steps`` steps (0: the head of ``init``).
+    2. The appearance head: ``app_steps`` steps on ``app_pairs`` scene pairs
+       (0: the one of ``init``, if any).
+    3. The rankers, always refitted, on ``rank_pairs`` scene pairs.
+
+    ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write.
+    ``progress(stage, done, total)`` with stage in "cache", "head", "appearance pairs",
+    "appearance", "rank".
+    """
+    from safetensors.torch import save_file
+
+    from dvmcli.detect.lite import AppearanceHead
+    from dvmcli.weights import load_state_dict, resolve_weights
+
+    if not folders:
+        raise ValueError("no scene folders given")
+    for f in folders:
+        if not (Path(f) / "scenes.jsonl").is_file() or not (Path(f) / "scene_pairs.jsonl").is_file():
+            raise ValueError(f"{f}: not a `dvm synth --scenes` folder (scenes.jsonl, scene_pairs.jsonl)")
+    if init is None and (steps == 0 or app_steps == 0):
+        raise ValueError("steps=0 or app_steps=0 keeps a part of an existing detector: give init")
+    t0 = time.perf_counter()
+    head, app = ProposalHead(), None
+    if init is not None:
+        state = load_state_dict(resolve_weights(init).path)
+        head.load_state_dict({k[5:]: v for k, v in state.items() if k.startswith("head.")})
+        app_state = {k[4:]: v for k, v in state.items() if k.startswith("app.")}
+        if app_state:
+            app = AppearanceHead(dim=int(app_state["net.4.weight"].shape[0]))
+            app.load_state_dict(app_state)
+    log: dict = {"steps": 0}
+    app_log: dict = {"steps": 0}
+
+    def tick(stage):
+        return progress and (lambda n, t, *_: progress(stage, n, t))
+
+    if steps > 0 or app_steps > 0:
+        if cache is not None and Path(cache).is_file():
+            data = torch.load(cache, weights_only=False)
+        else:
+            data = cache_scene_inputs(folders, cache, seed=seed, progress=tick("cache"))
+        if steps > 0:
+            head, log = train_head(data, steps, batch, lr, seed, init=head, time_budget_s=time_budget_s,
+                                   progress=tick("head"))  # fmt: skip
+        if app_steps > 0:
+            items, offset = [], 0
+            per = max(1, app_pairs // len(folders))
+            for f in folders:
+                items += appearance_pairs(
+                    Path(f), data["inputs"], offset, limit=per, progress=tick("appearance pairs")
+                )
+                offset += 2 * sum(1 for x in (Path(f) / "scenes.jsonl").read_text().splitlines() if x.strip())
+            app, app_log = train_appearance(items, app_steps, seed=seed, progress=tick("appearance"),
+                                            time_budget_s=time_budget_s)  # fmt: skip
+        del data
+    det = LiteDetector(head=head, appearance=app)
+    Xs, ys = [], []
+    per = max(1, rank_pairs // len(folders))
+    for f in folders:
+        X, y, _ = collect_rank_data(det, Path(f), per, tick("rank"))
+        Xs.append(X)
+        ys.append(y)
+    X, y = np.concatenate(Xs), np.concatenate(ys)
+    rankers = fit_rankers(X, y)
+    state = {"head." + k: v.detach().contiguous() for k, v in head.state_dict().items()}
+    if app is not None:
+        state.update({"app." + k: v.detach().contiguous() for k, v in app.state_dict().items()})
+    state.update({"rank." + k: v for k, v in rankers.items()})
+    summary = {
+        "model": "lite-detector", "folders": [str(f) for f in folders], "init": init,
+        "head_steps": log.get("steps", 0), "head_best_step": log.get("best_step"),
+        "head_val": (log.get("val") or [None])[-1], "appearance_steps": app_log.get("steps", 0),
+        "appearance_val_top1": (app_log.get("val") or [{}])[-1].get("top1"),
+        "rank_proposals": int(len(y)), "rank_positives": int(y.sum()),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }  # fmt: skip
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_file(state, str(out), metadata={"summary": json.dumps(summary)})
+    return summary
+
+
+def _cells(mask: np.ndarray, g: int) -> np.ndarray:
+    """The share of each of ``g x g`` cells that ``mask`` covers."""
+    return cv2.resize(mask, (g, g), interpolation=cv2.INTER_AREA)
+
+
+@torch.inference_mode()
+def appearance_pairs(folder: Path, inputs: torch.Tensor, cache_offset: int, size: int = 320,
+                     limit: int | None = None, progress=None) -> list[dict]:  # fmt: skip
+    """Training items of the appearance head from one folder's scene pairs.
+
+    ``inputs``: the cached head inputs (:func:`cache_scene_inputs`) whose full view of
+    scene ``i`` of this folder is ``cache_offset + 2 * i``. Each item holds the
+    cells (inputs, true-mask weights) of the reference crop, at the REF_SIZES
+    scale nearest the target's size, and of every object of the scene, and the
+    target's place among those objects.
+    """
+    from dvmcli.crop import crop_square
+    from dvmcli.detect.lite import REF_SIZES
+    from dvmcli.features import get_extractor
+
+    ext = get_extractor("xfeat")
+    folder = Path(folder)
+    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = rows[:limit] if limit else rows
+    scenes: dict[str, tuple[list, list[int], float]] = {}
+    items = []
+    g = size // STRIDE
+    for n, r in enumerate(rows, 1):
+        sid, k = r["id"].rsplit("-t", 1)
+        if sid not in scenes:
+            lab = np.asarray(Image.open(folder / r["query"].replace(".png", "_labels.png")))
+            sx = size / lab.shape[1]
+            lab = cv2.resize(lab, (size, size), interpolation=cv2.INTER_NEAREST)
+            vals = [int(v) for v in np.unique(lab) if v > 0]
+            x = inputs[cache_offset + 2 * int(sid.rsplit("-", 1)[1])].flatten(1).T  # (g*g, C)
+            objs = []
+            for v in vals:
+                w = torch.from_numpy(_cells((lab == v).astype(np.float32), g)).flatten()
+                keep = w > 0.05
+                objs.append((x[keep].clone(), w[keep]))
+            scenes[sid] = (objs, vals, sx)
+        objs, vals, sx = scenes[sid]
+        if int(k) + 1 not in vals:
+            continue
+        b = r["bbox"]
+        side = max(b[2] - b[0], b[3] - b[1]) * sx
+        s = min(REF_SIZES, key=lambda z: abs(np.log(side / (z / 1.15))))
+        ref = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        mask = np.asarray(Image.open(folder / r["ref"].replace(".png", "_mask.png"))).astype(np.float32) / 255
+        crop = crop_square(ref, r["ref_bbox"], s, 1.15)[0]
+        mcrop = crop_square(mask, r["ref_bbox"], s, 1.15)[0]
+        xr = head_inputs(ext, torch.from_numpy(crop).permute(2, 0, 1)[None].float() / 255)[0]
+        wr = torch.from_numpy(_cells(mcrop.astype(np.float32), s // STRIDE)).flatten()
+        keep = wr > 0.05
+        items.append({"ref": (xr.flatten(1).T[keep].half(), wr[keep]), "objects": objs,
+                      "target": vals.index(int(k) + 1)})  # fmt: skip
+        if progress:
+            progress(n, len(rows))
+    return items
+
+
+def _subsample(c: torch.Tensor, w: torch.Tensor, k: int, rng: np.random.Generator):
+    if len(c) <= k:
+        return c, w
+    step = len(c) // k
+    start = int(rng.integers(step))  # every step-th cell from a random start: spread over the object
+    return c[start::step][:k], w[start::step][:k]
+
+
+def _pooled(app, groups: list[tuple[torch.Tensor, torch.Tensor]], max_cells: int | None = None,
+            rng: np.random.Generator | None = None) -> torch.Tensor:  # fmt: skip
+    """Unit weighted-mean embeddings ``(G, D)`` of groups of cells ``[(cells (n, C), weights (n,))]``.
+
+    ``max_cells``: a random subset of at most this many cells per group (training speed).
+    """
+    if max_cells is not None and rng is not None:
+        groups = [_subsample(c, w, max_cells, rng) for c, w in groups]
+    x = torch.cat([c for c, _ in groups]).float()
+    w = torch.cat([wt for _, wt in groups]).float()
+    seg = torch.cat([torch.full((len(c),), i, dtype=torch.long) for i, (c, _) in enumerate(groups)])
+    e = app.cells(x) * w[:, None]
+    out = torch.zeros(len(groups), e.shape[1]).index_add_(0, seg, e)
+    return F.normalize(out, dim=-1)
+
+
+def train_appearance(items: list[dict], steps: int, batch: int = 32, lr: float = 2e-3, tau: float = 0.1,
+                     seed: int = 0, val_share: float = 0.05, progress=None,
+                     time_budget_s: float | None = None, max_cells: int = 48):  # fmt: skip
+    """Fit an AppearanceHead: InfoNCE of each reference against every object of the batch's scenes.
+
+    Returns the head and a log whose ``val`` holds the held-out top-1 of the target
+    among the objects of its own scene.
+    """
+    from dvmcli.detect.lite import AppearanceHead
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    app = AppearanceHead()
+    perm = rng.permutation(len(items))
+    n_val = max(1, int(len(items) * val_share))
+    val, tr = [items[i] for i in perm[:n_val]], [items[i] for i in perm[n_val:]]
+    opt = torch.optim.AdamW(app.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    log: dict = {"train": [], "val": []}
+    t0 = time.perf_counter()
+
+    def embed(chunk, sub=None):
+        refs = _pooled(app, [it["ref"] for it in chunk], sub, rng)
+        groups, starts = [], []
+        for it in chunk:
+            starts.append(len(groups))
+            groups.extend(it["objects"])
+        return refs, _pooled(app, groups, sub, rng), starts
+
+    def evaluate():
+        app.eval()
+        hits = []
+        with torch.no_grad():
+            for i in range(0, len(val), 64):
+                chunk = val[i : i + 64]
+                refs, objs, starts = embed(chunk)
+                for r, it, a in zip(refs, chunk, starts, strict=True):
+                    hits.append(int((objs[a : a + len(it["objects"])] @ r).argmax()) == it["target"])
+        app.train()
+        return float(np.mean(hits))
+
+    done = 0
+    for step in range(steps):
+        chunk = [tr[i] for i in rng.choice(len(tr), min(batch, len(tr)), replace=False)]
+        refs, objs, starts = embed(chunk, max_cells)
+        target = torch.tensor([a + it["target"] for a, it in zip(starts, chunk, strict=True)])
+        loss = F.cross_entropy(refs @ objs.T / tau, target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        done = step + 1
+        if step % 50 == 0:
+            log["train"].append({"step": step, "loss": float(loss.detach())})
+        if (step + 1) % 250 == 0 or step + 1 == steps:
+            log["val"].append({"step": step + 1, "top1": evaluate(), "wall_s": time.perf_counter() - t0})
+        if progress:
+            progress(step + 1, steps)
+        if time_budget_s and time.perf_counter() - t0 > time_budget_s:
+            log["val"].append({"step": step + 1, "top1": evaluate(), "wall_s": time.perf_counter() - t0})
+            break
+    app.eval()
+    log["steps"], log["wall_s"] = done, time.perf_counter() - t0
+    return app, log

@@ -1,0 +1,306 @@
+"""The lite detector: prompt parsing, CenterNet targets and decoding, ranking, and the trained weights."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from matplotlib import colors as mc
+from PIL import Image
+
+from dvmcli.cli import cli
+from dvmcli.detect import Detection, get_detector
+from dvmcli.detect.lite import (
+    IN_CHANNELS,
+    RANK_FEATURES,
+    RANKINGS,
+    LiteConfig,
+    LiteDetector,
+    ProposalHead,
+    decode,
+    nms,
+    working_shape,
+)
+from dvmcli.detect.prompt import colour_likelihood, colour_table, parse_prompt
+from dvmcli.synth.dataset import SynthConfig, synthesise
+from dvmcli.train.detector import centernet_targets, fit_logistic, fit_rankers, head_loss, train_head
+from tests.conftest import EXAMPLES
+
+
+# ------------------------------------------------------------------ prompts
+def test_prompt_colours_come_from_matplotlibs_tables():
+    p = parse_prompt("a dark red mug")
+    assert [n for n, _ in p.colours] == ["dark red"] and p.ungrounded == ("mug",)
+    np.testing.assert_allclose(p.colours[0][1], mc.to_rgb("xkcd:dark red"))
+    p = parse_prompt("Crimson, light blue and GRAY objects")
+    assert [n for n, _ in p.colours] == ["crimson", "light blue", "gray"] and p.ungrounded == ()
+    np.testing.assert_allclose(p.colours[0][1], mc.to_rgb("xkcd:crimson"))  # XKCD wins over CSS4
+    np.testing.assert_allclose(parse_prompt("aliceblue cup").colours[0][1], mc.to_rgb("aliceblue"))
+    assert parse_prompt("purple elongated object").ungrounded == ()  # dvm synth's prompts ground fully
+    assert parse_prompt(None).colours == () and parse_prompt("tea pot").ungrounded == ("tea", "pot")
+    assert len(colour_table()) > 1000
+
+
+def test_colour_likelihood_separates_named_colours():
+    img = np.zeros((4, 8, 3), np.uint8)
+    img[:, :4] = (200, 20, 20)
+    img[:, 4:] = (20, 40, 200)
+    red = colour_likelihood(img, mc.to_rgb("xkcd:red"))
+    assert red.shape == (4, 8) and red[:, :4].min() > 0.5 and red[:, 4:].max() < 0.05
+
+
+# ------------------------------------------------------------ head geometry
+def test_centernet_targets_of_one_box():
+    lab = np.zeros((64, 96), np.uint8)
+    lab[8:40, 16:48] = 3  # 32x32 px box, cells of 8 px on a (8, 12) grid
+    t = centernet_targets(lab, 8, 12)
+    assert t["centres"].tolist() == [[3, 4]]  # centre (32, 24) px = cell (row 3, col 4)
+    assert t["heat"][3, 4] == 1.0 and t["heat"].max() == 1.0 and (t["heat"] >= 1).sum() == 1
+    np.testing.assert_allclose(t["size"], np.log([[4.0, 4.0]]), atol=1e-6)
+    np.testing.assert_allclose(t["offset"], [[0.01, 0.01]], atol=1e-6)  # on a cell corner: clamped from 0
+    assert t["fg"][1:5, 2:6].min() == 1.0 and t["fg"][6:, :].max() == 0.0
+
+
+def test_decode_inverts_the_targets():
+    out = torch.full((6, 10, 10), -10.0)
+    out[0, 4, 6] = 5.0  # one peak
+    out[1, 4, 6] = 0.0  # offset 0.5 cell in x
+    out[2, 4, 6] = 0.0  # and in y
+    out[3, 4, 6] = float(np.log(4.0))  # 4 cells wide
+    out[4, 4, 6] = float(np.log(2.0))  # 2 cells high
+    boxes, scores = decode(out, k=5, min_peak=0.5)
+    assert len(boxes) == 1 and scores[0] > 0.99
+    np.testing.assert_allclose(
+        boxes[0], [(6.5 - 2) * 8, (4.5 - 1) * 8, (6.5 + 2) * 8, (4.5 + 1) * 8], atol=1e-5
+    )
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes():
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 10, 10], [20, 20, 30, 30]], float)
+    assert nms(boxes, np.array([0.5, 0.9, 0.1]), 0.6) == [1, 2]
+
+
+def test_working_shape_is_a_multiple_of_32():
+    assert working_shape(640, 480, 320) == (320, 256) and working_shape(100, 300, 320) == (96, 320)
+
+
+def test_head_learns_a_box():
+    torch.manual_seed(0)
+    lab = np.zeros((128, 128), np.uint8)
+    lab[40:88, 24:72] = 1
+    t = centernet_targets(lab, 16, 16)
+    x = torch.randn(4, IN_CHANNELS, 16, 16) * 0.1
+    x[:, :, 5:11, 3:9] += 1.0  # the object's cells look different
+    cache = {"inputs": x.half(), "targets": [t] * 4}
+    head, log = train_head(cache, steps=150, batch=3, lr=5e-3, val_share=0.25)
+    with torch.no_grad():
+        boxes, _ = decode(head(x[:1])[0], 1, 0.0)
+    iou = _iou(boxes[0], [24, 40, 72, 88])
+    assert iou > 0.5, (boxes[0], iou)
+    assert log["val"][-1]["focal"] < 1.0
+
+
+def test_head_loss_has_gradients_everywhere():
+    head = ProposalHead(width=16)
+    lab = np.zeros((64, 64), np.uint8)
+    lab[10:30, 20:50] = 1
+    loss, parts = head_loss(head(torch.randn(2, IN_CHANNELS, 8, 8)), [centernet_targets(lab, 8, 8)] * 2)
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in head.parameters())
+    assert set(parts) >= {"focal", "offset", "size", "fg"}
+
+
+def test_logistic_fit_recovers_a_separating_direction(rng):
+    X = rng.normal(size=(400, len(RANK_FEATURES)))
+    y = (X[:, 2] - 0.5 * X[:, 0] + 0.1 * rng.normal(size=400) > 0).astype(float)
+    w, b = fit_logistic(X, y)
+    assert w[2] > 2 and w[0] < -1 and abs(b) < 1
+    rankers = fit_rankers(X, y)
+    for name, used in RANKINGS.items():
+        unused = [i for i, f in enumerate(RANK_FEATURES) if f not in used]
+        assert torch.all(rankers[f"{name}.w"][unused] == 0)
+
+
+def _iou(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def test_config_and_registry_validate():
+    with pytest.raises(ValueError, match="valid: both, prompt, reference"):
+        LiteConfig(ranking="nope")
+    with pytest.raises(ValueError, match="valid names: foundation, full-image, given, lite"):
+        get_detector("nope")
+
+
+# --------------------------------------------------------- trained weights
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """A few cluttered test-split scenes (unseen objects) and their detector pairs."""
+    out = tmp_path_factory.mktemp("scenes")
+    synthesise(out, SynthConfig(split="test", objects=8, views=2, pairs_per_object=1, size=128, scenes=8,
+                                seed=3, workers=1))  # fmt: skip
+    return out
+
+
+@pytest.fixture(scope="module")
+def lite():
+    return get_detector("lite")
+
+
+def _pairs(folder):
+    return [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+
+
+def test_scene_pairs_are_consistent(scenes):
+    pairs = _pairs(scenes)
+    gts = {json.loads(x)["id"]: json.loads(x) for x in (scenes / "scene_gt.jsonl").read_text().splitlines()}
+    views = [json.loads(x) for x in (scenes / "views.jsonl").read_text().splitlines()]
+    assert len(pairs) >= 10
+    for p in pairs:
+        g = gts[p["id"]]
+        ref = next(v for v in views if v["image"] == p["ref"])
+        assert ref["object"] == p["object"] and ref["prompt"] == p["prompt"]  # one appearance per object
+        Rr = np.asarray(p["ref_rotation"])
+        Rq = np.asarray(g["R_delta"]) @ Rr
+        np.testing.assert_allclose(Rq @ Rq.T, np.eye(3), atol=1e-9)
+        lab = np.asarray(Image.open(scenes / p["query"].replace(".png", "_labels.png")))
+        assert lab.max() >= 1 and g["bbox"] == p["bbox"]
+
+
+def test_lite_finds_unseen_objects_in_clutter(scenes, lite):
+    """The bundled weights on fresh test-split scenes (unseen objects): the reference re-ranking
+    finds more targets than the prompt ranking alone (300 pairs, README: 0.60 vs 0.25)."""
+    hits = {"both": [], "prompt": []}
+    for p in _pairs(scenes):
+        q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
+        ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
+        d = lite(q, prompt=p["prompt"], reference=ref, reference_box=p["ref_bbox"])
+        assert isinstance(d, Detection) and d.proposals and d.proposals[0]["xyxy"] == list(d.xyxy)
+        hits["both"].append(d.source == "detector" and _iou(d.xyxy, p["bbox"]) >= 0.5)
+        boxes, feats, _ = lite.proposals(q, p["prompt"], ref, p["ref_bbox"])
+        best = boxes[int(np.argmax(lite.rank(feats, "prompt")))]
+        hits["prompt"].append(_iou(best, p["bbox"]) >= 0.5)
+    both, prompt = np.mean(hits["both"]), np.mean(hits["prompt"])
+    assert both >= 0.35 and both > prompt + 0.1, (both, prompt)
+
+
+def test_ranking_uses_the_reference(scenes, lite):
+    """Each proposal's similarity: higher for the proposal on the target than on the others, mostly."""
+    wins = []
+    for p in _pairs(scenes)[:12]:
+        q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
+        ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
+        boxes, feats, _ = lite.proposals(q, p["prompt"], ref, p["ref_bbox"])
+        ious = np.array([_iou(b, p["bbox"]) for b in boxes])
+        if ious.max() < 0.5 or (ious < 0.3).sum() == 0:
+            continue
+        sim = feats[:, RANK_FEATURES.index("similarity")]
+        wins.append(sim[ious.argmax()] > np.median(sim[ious < 0.3]))
+    assert len(wins) >= 5 and np.mean(wins) >= 0.7, wins
+
+
+def test_detector_warns_about_words_it_cannot_ground(lite):
+    img = np.asarray(Image.open(EXAMPLES / "duck" / "query.png").convert("RGB"))
+    d = lite(img, prompt="rubber duck")
+    assert any("'rubber', 'duck'" in w for w in d.warnings)
+    assert any("no reference" in w for w in d.warnings)
+
+
+def test_a_degenerate_image_falls_back_to_the_whole_image(lite):
+    d = lite(np.full((64, 80, 3), 128, np.uint8), reference=np.full((64, 64, 3), 128, np.uint8))
+    if d.source == "full-image":
+        assert d.xyxy == (0.0, 0.0, 80.0, 64.0) and d.warnings
+    else:  # a flat grey image may still hold a weak proposal; then it lies inside the image
+        assert 0 <= d.xyxy[0] < d.xyxy[2] <= 80 and 0 <= d.xyxy[1] < d.xyxy[3] <= 64
+
+
+def test_estimate_without_a_box_detects_and_reports_both_scores(tmp_path):
+    duck = EXAMPLES / "duck"
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(cli, ["estimate", str(duck / "ref.png"), str(duck / "query.png"), "--K",
+                                 str(duck / "K.json"), "--prompt", "duck", "--ref-bbox", "114,44,237,172",
+                                 "--features", "xfeat", "-o", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    d = json.loads(out.read_text())
+    assert d["model"]["detector"] == "lite" and d["bbox"]["source"] in ("detector", "full-image")
+    assert "proposals" in d["bbox"] and isinstance(d["bbox"]["similarity"], float)
+    gt = json.loads((duck / "gt.json").read_text())
+    assert _iou(d["bbox"]["xyxy"], gt["bbox"]) > 0.5
+    png = tmp_path / "o.png"
+    r = CliRunner().invoke(cli, ["viz", str(out), "-o", str(png), "--proposals"])
+    assert r.exit_code == 0, r.output
+    plain = tmp_path / "p.png"
+    assert CliRunner().invoke(cli, ["viz", str(out), "-o", str(plain)]).exit_code == 0
+    assert not np.array_equal(np.asarray(Image.open(png)), np.asarray(Image.open(plain)))
+
+
+@pytest.mark.parametrize(
+    ("extra", "msg"),
+    [
+        (["--ranking", "nope"], "Invalid value for '--ranking'"),
+        (
+            ["--ranking", "prompt", "--detector", "full-image"],
+            "not apply to the 'full-image' detector (only to: foundation, lite)",
+        ),
+        (["--detector-weights", "missing.safetensors"], "not found"),
+    ],
+)
+def test_detector_options_are_checked(extra, msg):
+    duck = EXAMPLES / "duck"
+    r = CliRunner().invoke(cli, ["estimate", str(duck / "ref.png"), str(duck / "query.png"), *extra])
+    assert r.exit_code == 2 and msg in r.output, r.output
+
+
+def test_eval_compares_detected_and_given_boxes(scenes, tmp_path):
+    rep = tmp_path / "rep.json"
+    r = CliRunner().invoke(cli, ["eval", "--pairs", str(scenes / "scene_pairs.jsonl"), "--gt",
+                                 str(scenes / "scene_gt.jsonl"), "--compare-boxes", "--limit", "4",
+                                 "--features", "xfeat", "-o", str(rep)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    d = json.loads(rep.read_text())
+    assert d["detection"]["n"] == 4 and 0 <= d["detection"]["hit_rate@0.5"] <= 1
+    assert d["given_boxes"]["method"]["n"] == 4 and d["translation_direction_deg"]["n"] == 4
+    assert "hit rate" in r.output
+
+
+def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
+    out = tmp_path / "det.safetensors"
+    args = ["--steps", "5", "--batch", "4", "--rank-pairs", "6", "--app-steps", "5", "--app-pairs", "6"]
+    r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(out), *args])
+    assert r.exit_code == 0, r.output
+    det = LiteDetector(weights=str(out))
+    assert det.weights_name == "det.safetensors" and len(det.sha256) == 64 and "both.w" in det.ranker
+    assert det.appearance is not None and det.similarity_index == RANK_FEATURES.index("appearance")
+    again = tmp_path / "again.safetensors"  # rankers only, the heads kept
+    r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(again), "--steps", "0",
+                                 "--app-steps", "0", "--rank-pairs", "6", "--init", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    from safetensors.torch import load_file
+
+    a, b = load_file(out), load_file(again)
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("rank."))
+    r = CliRunner().invoke(cli, ["train-detector", str(tmp_path), "-o", str(out)])
+    assert r.exit_code == 2 and "not a `dvm synth --scenes` folder" in r.output
+
+
+def test_reference_without_box_is_found_from_the_prompt(scenes):
+    """A scene as the reference: not an object-centred crop, so the detector crops it (and says so)."""
+    from dvmcli.api import Estimator
+
+    p = _pairs(scenes)[0]
+    est = Estimator.from_pretrained(features="xfeat", ref_detection="auto")  # the CLI's --detect-ref
+    res = est(scenes / p["query"], scenes / p["query"], prompt=p["prompt"], K=p["K"], K_ref=p["K"])
+    x0, y0, x1, y1 = res.ref_bbox.xyxy
+    assert res.ref_bbox.source == "detector" and (x1 - x0) * (y1 - y0) < 0.5 * 256 * 256
+    assert any("found the object in the reference" in w for w in res.warnings)
+    never = Estimator.from_pretrained(
+        features="xfeat"
+    )  # the default: a reference without a box is used whole
+    res = never(scenes / p["query"], scenes / p["query"], prompt=p["prompt"], K=p["K"], K_ref=p["K"])
+    assert res.ref_bbox.source == "full-image"
