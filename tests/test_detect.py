@@ -249,6 +249,7 @@ def test_estimate_without_a_box_detects_and_reports_both_scores(tmp_path):
             "not apply to the 'full-image' detector (only to: foundation, lite)",
         ),
         (["--detector-weights", "missing.safetensors"], "not found"),
+        (["--detector-weights", "dvmnet-lite-wip"], "not lite-detector weights"),
     ],
 )
 def test_detector_options_are_checked(extra, msg):

@@ -517,3 +517,59 @@ def train_appearance(items: list[dict], steps: int, batch: int = 32, lr: float =
     app.eval()
     log["steps"], log["wall_s"] = done, time.perf_counter() - t0
     return app, log
+
+
+@torch.inference_mode()
+def proposal_appearance_pairs(folder: Path, inputs: torch.Tensor, cache_offset: int, head: ProposalHead,
+                              size: int = 320, limit: int | None = None,
+                              progress=None) -> list[dict]:  # fmt: skip
+    """Like :func:`appearance_pairs`, but the candidates are the proposal head's boxes pooled with its
+    predicted foreground, as at inference; the target is the proposal of highest IoU (>= 0.5)."""
+    from dvmcli.crop import crop_square
+    from dvmcli.detect.lite import REF_SIZES, decode, nms
+    from dvmcli.features import get_extractor
+
+    ext = get_extractor("xfeat")
+    folder = Path(folder)
+    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = rows[:limit] if limit else rows
+    scenes: dict[str, tuple] = {}
+    items = []
+    for n, r in enumerate(rows, 1):
+        sid = r["id"].rsplit("-t", 1)[0]
+        if sid not in scenes:
+            x = inputs[cache_offset + 2 * int(sid.rsplit("-", 1)[1])].float()
+            out = head(x[None])[0]
+            boxes, sc = decode(out, 24, 0.02)
+            boxes = boxes[nms(boxes, sc, 0.6)]
+            fg = torch.sigmoid(out[5])
+            g = fg.shape[0]
+            groups = []
+            for b in boxes:
+                c0, r0 = int(np.clip(b[0] // STRIDE, 0, g - 1)), int(np.clip(b[1] // STRIDE, 0, g - 1))
+                c1, r1 = max(c0 + 1, int(np.ceil(b[2] / STRIDE))), max(r0 + 1, int(np.ceil(b[3] / STRIDE)))
+                cells = x[:, r0:r1, c0:c1].flatten(1).T
+                w = fg[r0:r1, c0:c1].flatten() + 1e-3
+                groups.append((cells.half(), w))
+            scenes[sid] = (boxes, groups)
+        boxes, groups = scenes[sid]
+        if not len(boxes):
+            continue
+        s_img = size / float(Image.open(folder / r["query"]).size[0])  # scenes are square
+        ious = np.array([_iou(b / s_img, r["bbox"]) for b in boxes])
+        if ious.max() < 0.5:
+            continue
+        b = r["bbox"]
+        side = max(b[2] - b[0], b[3] - b[1]) * s_img
+        s = min(REF_SIZES, key=lambda z: abs(np.log(side / (z / 1.15))))
+        ref = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        crop = crop_square(ref, r["ref_bbox"], s, 1.15)[0]
+        xr = head_inputs(ext, torch.from_numpy(crop).permute(2, 0, 1)[None].float() / 255)
+        wr = torch.sigmoid(head(xr)[0, 5]).flatten() + 1e-3  # predicted foreground, as at inference
+        # Near-duplicates of the target (IoU >= 0.5) are no negatives: keep the best one only.
+        keep = [i for i in range(len(boxes)) if ious[i] < 0.5 or i == int(ious.argmax())]
+        items.append({"ref": (xr[0].flatten(1).T.half(), wr), "objects": [groups[i] for i in keep],
+                      "target": keep.index(int(ious.argmax()))})  # fmt: skip
+        if progress:
+            progress(n, len(rows))
+    return items
