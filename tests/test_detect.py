@@ -305,3 +305,16 @@ def test_reference_without_box_is_found_from_the_prompt(scenes):
     )  # the default: a reference without a box is used whole
     res = never(scenes / p["query"], scenes / p["query"], prompt=p["prompt"], K=p["K"], K_ref=p["K"])
     assert res.ref_bbox.source == "full-image"
+
+
+def test_detect_ref_flag_searches_the_reference(scenes):
+    p = _pairs(scenes)[0]
+    scene = str(scenes / p["query"])
+    base = ["estimate", scene, scene, "--prompt", p["prompt"], "--features", "xfeat"]
+    r = CliRunner().invoke(cli, [*base, "--detect-ref"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["ref_bbox"]["source"] == "detector"
+    assert any("found the object in the reference" in w for w in d["warnings"])
+    d = json.loads(CliRunner().invoke(cli, base).stdout)
+    assert d["ref_bbox"]["source"] == "full-image"
