@@ -181,7 +181,9 @@ def test_lite_finds_unseen_objects_in_clutter(scenes, lite):
         q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
         ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
         d = lite(q, prompt=p["prompt"], reference=ref, reference_box=p["ref_bbox"])
-        assert isinstance(d, Detection) and d.proposals and d.proposals[0]["xyxy"] == list(d.xyxy)
+        assert isinstance(d, Detection) and d.proposals
+        if d.source == "detector":  # else the best proposal was below LiteConfig.min_score
+            assert d.proposals[0]["xyxy"] == list(d.xyxy)
         hits["both"].append(d.source == "detector" and _iou(d.xyxy, p["bbox"]) >= 0.5)
         boxes, feats, _ = lite.proposals(q, p["prompt"], ref, p["ref_bbox"])
         best = boxes[int(np.argmax(lite.rank(feats, "prompt")))]
