@@ -25,6 +25,7 @@ from dvmcli.detect.lite import (
     working_shape,
 )
 from dvmcli.detect.prompt import colour_likelihood, colour_table, parse_prompt
+from dvmcli.eval.metrics import box_iou
 from dvmcli.synth.dataset import SynthConfig, synthesise
 from dvmcli.train.detector import centernet_targets, fit_logistic, fit_rankers, head_loss, train_head
 from tests.conftest import EXAMPLES
@@ -98,7 +99,7 @@ def test_head_learns_a_box():
     head, log = train_head(cache, steps=150, batch=3, lr=5e-3, val_share=0.25)
     with torch.no_grad():
         boxes, _ = decode(head(x[:1])[0], 1, 0.0)
-    iou = _iou(boxes[0], [24, 40, 72, 88])
+    iou = box_iou(boxes[0], [24, 40, 72, 88])
     assert iou > 0.5, (boxes[0], iou)
     assert log["val"][-1]["focal"] < 1.0
 
@@ -122,13 +123,6 @@ def test_logistic_fit_recovers_a_separating_direction(rng):
     for name, used in RANKINGS.items():
         unused = [i for i, f in enumerate(RANK_FEATURES) if f not in used]
         assert torch.all(rankers[f"{name}.w"][unused] == 0)
-
-
-def _iou(a, b) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 
 
 def test_config_and_registry_validate():
@@ -184,10 +178,10 @@ def test_lite_finds_unseen_objects_in_clutter(scenes, lite):
         assert isinstance(d, Detection) and d.proposals
         if d.source == "detector":  # else the best proposal was below LiteConfig.min_score
             assert d.proposals[0]["xyxy"] == list(d.xyxy)
-        hits["both"].append(d.source == "detector" and _iou(d.xyxy, p["bbox"]) >= 0.5)
+        hits["both"].append(d.source == "detector" and box_iou(d.xyxy, p["bbox"]) >= 0.5)
         boxes, feats, _ = lite.proposals(q, p["prompt"], ref, p["ref_bbox"])
         best = boxes[int(np.argmax(lite.rank(feats, "prompt")))]
-        hits["prompt"].append(_iou(best, p["bbox"]) >= 0.5)
+        hits["prompt"].append(box_iou(best, p["bbox"]) >= 0.5)
     both, prompt = np.mean(hits["both"]), np.mean(hits["prompt"])
     assert both >= 0.35 and both > prompt + 0.1, (both, prompt)
 
@@ -199,7 +193,7 @@ def test_ranking_uses_the_reference(scenes, lite):
         q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
         ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
         boxes, feats, _ = lite.proposals(q, p["prompt"], ref, p["ref_bbox"])
-        ious = np.array([_iou(b, p["bbox"]) for b in boxes])
+        ious = np.array([box_iou(b, p["bbox"]) for b in boxes])
         if ious.max() < 0.5 or (ious < 0.3).sum() == 0:
             continue
         sim = feats[:, RANK_FEATURES.index("similarity")]
@@ -233,7 +227,7 @@ def test_estimate_without_a_box_detects_and_reports_both_scores(tmp_path):
     assert d["model"]["detector"] == "lite" and d["bbox"]["source"] in ("detector", "full-image")
     assert "proposals" in d["bbox"] and isinstance(d["bbox"]["similarity"], float)
     gt = json.loads((duck / "gt.json").read_text())
-    assert _iou(d["bbox"]["xyxy"], gt["bbox"]) > 0.5
+    assert box_iou(d["bbox"]["xyxy"], gt["bbox"]) > 0.5
     png = tmp_path / "o.png"
     r = CliRunner().invoke(cli, ["viz", str(out), "-o", str(png), "--proposals"])
     assert r.exit_code == 0, r.output

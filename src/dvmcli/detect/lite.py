@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from dvmcli.detect import DETECTORS, Detection
 from dvmcli.detect.prompt import ParsedPrompt, colour_likelihood, parse_prompt
 from dvmcli.errors import WeightsError
+from dvmcli.eval.metrics import box_iou
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -183,17 +184,16 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> list[int]:
     order = np.argsort(-scores, kind="stable")
     keep: list[int] = []
     for i in order:
-        if all(_iou(boxes[i], boxes[j]) <= iou for j in keep):
+        if all(box_iou(boxes[i], boxes[j]) <= iou for j in keep):
             keep.append(int(i))
     return keep
 
 
-def _iou(a, b) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+def _colour_map(work: np.ndarray, prompt: ParsedPrompt) -> np.ndarray | None:
+    """``(H, W)`` likelihood of the prompt's colours (the best of them per pixel), None without colours."""
+    if not prompt.has_colour:
+        return None
+    return np.max([colour_likelihood(work, rgb) for _, rgb in prompt.colours], axis=0)
 
 
 def working_shape(w: int, h: int, size: int) -> tuple[int, int]:
@@ -314,15 +314,15 @@ class LiteDetector:
 
     # ------------------------------------------------------------------ scoring
     def rank_features(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor, boxes: np.ndarray,
-                      objectness: np.ndarray, prompt: ParsedPrompt,
+                      objectness: np.ndarray, like: np.ndarray | None,
                       ref: _Reference | None) -> np.ndarray:  # fmt: skip
-        """``(N, len(RANK_FEATURES))`` ranking inputs of boxes in working px."""
+        """``(N, len(RANK_FEATURES))`` ranking inputs of boxes in working px.
+
+        ``like``: the prompt's colour likelihood over ``work`` (:func:`_colour_map`), or None.
+        """
         Hc, Wc = inp.shape[-2:]
         fg = torch.sigmoid(out[5])
         fg_px = cv2.resize(fg.numpy(), (work.shape[1], work.shape[0]), interpolation=cv2.INTER_LINEAR)
-        like = None
-        if prompt.has_colour:
-            like = np.max([colour_likelihood(work, rgb) for _, rgb in prompt.colours], axis=0)
         desc = inp[0, :64]
         app = self.appearance(inp)[0] if self.appearance is not None and ref is not None else None
         feats = np.zeros((len(boxes), len(RANK_FEATURES)))
@@ -393,8 +393,9 @@ class LiteDetector:
         out = self.head(inp)[0]
         boxes, obj = decode(out, self.config.max_proposals, self.config.min_peak)
         parsed = parse_prompt(prompt)
-        if parsed.has_colour:
-            boxes, obj = self._colour_proposals(work, out, parsed, boxes, obj)
+        like = _colour_map(work, parsed)
+        if like is not None:
+            boxes, obj = self._colour_proposals(work, out, like, boxes, obj)
         if len(boxes):
             boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, W)
             boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, H)
@@ -405,12 +406,16 @@ class LiteDetector:
         if self.config.refine and len(boxes):
             boxes, obj = self._refined(boxes, obj, out)
         ref = self.reference_features(reference, reference_box) if reference is not None else None
-        feats = self.rank_features(work, inp, out, boxes, obj, parsed, ref)
         self.whole_image_features = None
-        if ref is not None:
+        if ref is None:
+            feats = self.rank_features(work, inp, out, boxes, obj, like, ref)
+        else:
+            # The whole image is scored in the same pass, as one more row.
             whole = np.array([[0.0, 0.0, float(W), float(H)]])
             top = np.array([float(obj.max()) if len(obj) else 0.0])
-            self.whole_image_features = self.rank_features(work, inp, out, whole, top, parsed, ref)[0]
+            rows = self.rank_features(work, inp, out, np.concatenate([boxes.reshape(-1, 4), whole]),
+                                      np.concatenate([obj, top]), like, ref)  # fmt: skip
+            feats, self.whole_image_features = rows[:-1], rows[-1]
         scale = np.array([w / W, h / H, w / W, h / H])
         return boxes * scale, feats, parsed
 
@@ -435,15 +440,14 @@ class LiteDetector:
             if len(xs) < 16:
                 continue
             r = np.array([x0 + xs.min(), y0 + ys.min(), x0 + xs.max() + 1, y0 + ys.max() + 1], float)
-            if _iou(r, b) < 0.9:
+            if box_iou(r, b) < 0.9:
                 extra_b.append(r)
                 extra_s.append(s)
         if not extra_b:
             return boxes, obj
         return np.concatenate([boxes, np.asarray(extra_b)]), np.concatenate([obj, np.asarray(extra_s)])
 
-    def _colour_proposals(self, work, out, parsed, boxes, obj):
-        like = np.max([colour_likelihood(work, rgb) for _, rgb in parsed.colours], axis=0)
+    def _colour_proposals(self, work, out, like, boxes, obj):
         n, _, stats, _ = cv2.connectedComponentsWithStats((like > 0.5).astype(np.uint8), connectivity=8)
         heat = torch.sigmoid(out[0]).numpy()
         extra_b, extra_s = [], []

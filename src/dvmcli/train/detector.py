@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from dvmcli.detect.lite import RANK_FEATURES, RANKINGS, STRIDE, LiteDetector, ProposalHead, head_inputs
+from dvmcli.eval.metrics import box_iou
 
 __all__ = [
     "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_rankers", "head_loss", "train_head",
@@ -222,14 +223,6 @@ def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed:
     return head, log
 
 
-def _iou(a, b) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    u = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / u if u > 0 else 0.0
-
-
 def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None, progress=None):
     """Ranking inputs and labels (IoU >= 0.5) of every proposal on a folder's scene pairs."""
     folder = Path(folder)
@@ -243,7 +236,7 @@ def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None,
         if not len(boxes):
             continue
         feats.append(f)
-        labels.append(np.array([_iou(b, r["bbox"]) >= 0.5 for b in boxes], np.float64))
+        labels.append(np.array([box_iou(b, r["bbox"]) >= 0.5 for b in boxes], np.float64))
         groups.append(np.full(len(boxes), n))
         if progress:
             progress(n + 1, len(rows))
