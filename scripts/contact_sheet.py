@@ -1,6 +1,6 @@
 """A contact sheet of a `dvm synth` folder: the first views of the first objects, one row each.
 
-    python scripts/contact_sheet.py DATA_DIR OUT.png [--objects 8] [--views 6] [--tile 96]
+python scripts/contact_sheet.py DATA_DIR OUT.png [--objects 8] [--views 6] [--tile 96]
 """
 
 from __future__ import annotations

@@ -23,22 +23,36 @@ def est(angle_deg: float, conf: float) -> RotationEstimate:
 
 
 def test_fuse_prefers_a_reliable_matcher():
-    cfg = FusionConfig(matcher_confidence=0.5, network_min_angle_deg=100.0)
+    cfg = FusionConfig(matcher_confidence=0.5, fallback="network", network_min_angle_deg=100.0)
     out = fuse(est(20, 0.8), est(150, 0.9), cfg)
     assert out.source == "matching" and out.confidence == 0.8
     np.testing.assert_allclose(out.delta_R, est(20, 0).delta_R)
 
 
 def test_fuse_falls_back_to_the_network_on_large_rotations_only():
-    cfg = FusionConfig(matcher_confidence=0.5, network_min_angle_deg=100.0, network_confidence_scale=0.5)
+    cfg = FusionConfig(
+        matcher_confidence=0.5, fallback="network", network_min_angle_deg=100.0, network_confidence_scale=0.5
+    )
     far = fuse(est(20, 0.1), est(150, 0.6), cfg)
     assert far.source == "dvmnet" and far.confidence == pytest.approx(0.3)
     near = fuse(est(20, 0.1), est(40, 0.6), cfg)
     assert near.source == "identity" and near.confidence == 0.0
     np.testing.assert_array_equal(near.delta_R, np.eye(3))
     # the network switched off: the identity whenever the matcher is unreliable
-    off = fuse(est(20, 0.1), est(150, 0.6), FusionConfig(network_min_angle_deg=None))
+    off = fuse(est(20, 0.1), est(150, 0.6), FusionConfig(fallback="identity"))
     assert off.source == "identity"
+
+
+def test_fuse_with_matches_needs_the_lifted_matches():
+    cfg = FusionConfig(matcher_confidence=0.5, fallback="matches", network_confidence_scale=0.5)
+    lifted = RotationEstimate(est(60, 0).delta_R, 0.6, (), "dvmnet+matches")
+    out = fuse(est(20, 0.1), lifted, cfg)
+    assert out.source == "dvmnet+matches" and out.confidence == pytest.approx(0.3)
+    np.testing.assert_allclose(out.delta_R, lifted.delta_R)
+    alone = fuse(est(20, 0.1), est(60, 0.6), cfg)  # the network without agreeing matches
+    assert alone.source == "identity" and "agree in 3-D" in alone.warnings[0]
+    with pytest.raises(ValueError, match="valid names: identity, matches, network"):
+        FusionConfig(fallback="always")
 
 
 @needs_wheels
@@ -118,7 +132,7 @@ def test_default_estimate_reports_its_source_and_feature_weights():
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["model"]["rotation"] == "fused"
-    assert d["model"]["rotation_source"] in ("matching", "dvmnet", "identity")
+    assert d["model"]["rotation_source"] in ("matching", "dvmnet+matches", "identity")
     assert "xfeat" in d["model"]["weights"]
     info = json.loads(run("info", "--json").stdout)
     fw = info["feature_weights"]["xfeat-lighterglue"]
@@ -130,14 +144,17 @@ def test_default_estimate_reports_its_source_and_feature_weights():
 def test_the_network_branch_runs_when_switched_on():
     from dvmcli.rotation.fused import FusedRotation
 
-    off = FusedRotation()
+    off = FusedRotation(fusion=FusionConfig(fallback="identity"))
     assert off.network is None and "dvmnet" not in off.weights_name
-    on = FusedRotation(weights="dvmnet-lite-wip", fusion=FusionConfig(network_min_angle_deg=0.0))
+    on = FusedRotation(weights="dvmnet-lite-wip", fusion=FusionConfig(fallback="network"))
     flat = np.full((512, 512, 3), 90, np.uint8)  # nothing to match: the network answers
     K = np.array([[500.0, 0, 256], [0, 500.0, 256], [0, 0, 1]])
     out = on(flat, flat.copy(), K, K)
     assert out.source == "dvmnet" and np.all(np.isfinite(out.delta_R))
     assert on.weights_name.startswith("dvmnet-lite-wip+")
+    default = FusedRotation()  # with matches: nothing to match on a flat image, so the identity
+    out = default(flat, flat.copy(), K, K)
+    assert out.source == "identity" and out.confidence == 0.0
 
 
 @needs_wheels
@@ -158,8 +175,13 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
     K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
     assert be(img, img.copy(), K, K).confidence > 0.9 and calls == []  # XFeat was sure
     flat = np.full((256, 256, 3), 128, np.uint8)
-    out = be(flat, flat.copy(), K, K)  # nothing to match: both stages run, identity with confidence 0
+    out = be(flat, flat + 1, K, K)  # nothing to match: both stages run, identity with confidence 0
     assert len(calls) == 2 and out.confidence == 0.0
+    be(flat, flat + 2, K, K)  # the reference's features are cached: only the new query is extracted
+    assert len(calls) == 3
+    be.clear_cache()
+    be(flat, flat + 2, K, K)
+    assert len(calls) == 5
     with pytest.raises(ValueError, match="single extractor"):
         FeatureMatching(features="xfeat,sift", matcher="mnn")
     with pytest.raises(ValueError, match="valid names"):
@@ -167,7 +189,46 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
 
 
 def test_the_identity_fallback_says_why():
-    on = fuse(est(20, 0.1), est(40, 0.6), FusionConfig(network_min_angle_deg=100.0))
-    off = fuse(est(20, 0.1), None, FusionConfig())
+    on = fuse(est(20, 0.1), est(40, 0.6), FusionConfig(fallback="network", network_min_angle_deg=100.0))
+    off = fuse(est(20, 0.1), None, FusionConfig(fallback="identity"))
     assert "network saw a small rotation" in on.warnings[0]
     assert "network branch is off" in off.warnings[0]
+
+
+def test_fallback_and_weights_options_are_checked():
+    duck = EXAMPLES / "duck"
+    base = ["estimate", duck / "ref.png", duck / "query.png"]
+    r = run(*base, "--weights", "dvmnet-lite-wip")  # the default fallback (identity) runs no network
+    assert r.exit_code == 2 and "--fallback network or --fallback matches" in r.output
+    r = run(*base, "--rotation", "matching", "--fallback", "matches")
+    assert r.exit_code == 2 and "--fallback does not apply to the 'matching' rotation backend" in r.output
+    r = run(*base, "--fallback", "sometimes")
+    assert r.exit_code == 2 and "Traceback" not in r.output
+
+
+@needs_wheels
+def test_the_matches_fallback_runs_from_the_command_line():
+    duck = EXAMPLES / "duck"
+    g = json.loads((duck / "gt.json").read_text())
+    box, rbox = ",".join(map(str, g["bbox"])), ",".join(map(str, g["ref_bbox"]))
+    args = ["estimate", duck / "ref.png", duck / "query.png", "--K", duck / "K.json", "--bbox", box]
+    args += ["--ref-bbox", rbox, "--features", "xfeat", "--fallback", "matches"]
+    args += ["--weights", "dvmnet-lite-wip"]
+    r = run(*args)
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["model"]["rotation_source"] in ("matching", "dvmnet+matches", "identity")
+    assert d["model"]["weights"].startswith("dvmnet-lite-wip+")
+
+
+@needs_wheels
+def test_matching_estimate_returns_the_matches_it_solved_from():
+    from dvmcli.rotation.matching import FeatureMatching
+
+    img = textured(256, seed=6)
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    be = FeatureMatching(features="xfeat")
+    est_, (p0, p1) = be.estimate(img, img.copy(), K, K)
+    assert p0.shape == p1.shape and p0.shape[1] == 2 and len(p0) == be.last_stats.matches >= 8
+    np.testing.assert_allclose(p0, p1, atol=1.0)  # the same image twice: every match in place
+    np.testing.assert_allclose(be(img, img.copy(), K, K).delta_R, est_.delta_R)

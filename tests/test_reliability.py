@@ -116,7 +116,7 @@ def test_unexpected_errors_are_one_line_and_do_not_stop_a_batch(tmp_path, monkey
     def boom(self, *a, **k):
         raise RuntimeError("simulated bug\nwith a second line")
 
-    monkeypatch.setattr(FeatureMatching, "__call__", boom)
+    monkeypatch.setattr(FeatureMatching, "estimate", boom)  # the path of both fused and matching
     ref, q = str(EXAMPLES / "duck" / "ref.png"), str(EXAMPLES / "duck" / "query.png")
     r = CliRunner().invoke(cli, ["estimate", ref, q])
     assert r.exit_code == 2 and r.stderr.count("\n") == 1 and "internal error (RuntimeError)" in r.stderr

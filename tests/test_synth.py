@@ -11,7 +11,7 @@ from PIL import Image
 
 from dvmcli.cli import cli
 from dvmcli.synth.assets import named_meshes, object_split, procedural_meshes
-from dvmcli.synth.dataset import SynthConfig, colour_name, synthesise
+from dvmcli.synth.dataset import SynthConfig, colour_name, select_objects, synthesise
 from dvmcli.synth.render import Renderer
 
 
@@ -151,3 +151,19 @@ def test_textures_include_photos_and_full_contrast(tmp_path):
         assert a.max() - a.min() > 60, p  # high contrast, something to match
     if photos:  # kinds 5-9 are photo crops: many distinct grey levels
         assert len(np.unique(np.asarray(Image.open(paths[7]).convert("L")))) > 60  # cells have <= 40
+
+
+def test_train_split_has_named_and_composed_objects_the_test_split_lacks(tmp_path):
+    from dvmcli.synth.assets import COMPOSED_TRAIN, NAMED, TRAIN_NAMED, composed_meshes, composed_obj
+
+    assert not set(TRAIN_NAMED) & set(NAMED) and COMPOSED_TRAIN > 0
+    a = composed_obj(7, tmp_path / "a.obj").read_text()
+    assert composed_obj(7, tmp_path / "b.obj").read_text() == a  # deterministic in the index
+    assert composed_obj(8, tmp_path / "c.obj").read_text() != a
+    (m,) = composed_meshes([7], tmp_path)
+    assert m.name == "comp-0007" and np.linalg.norm(m.vertices, axis=1).max() == pytest.approx(1.0, abs=1e-4)
+    cfg = SynthConfig(split="train", objects=120, views=2, pairs_per_object=1, size=32, workers=1, seed=0)
+    names = [o.name for o in select_objects(cfg, tmp_path)]
+    assert len(set(names)) == 120
+    assert any(n.startswith("comp-") for n in names) and any(n.startswith("proc-") for n in names)
+    assert any(n in TRAIN_NAMED for n in names) and not any(n in NAMED for n in names)

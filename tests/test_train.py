@@ -169,6 +169,7 @@ def test_surface_points_follow_the_crop_rotation(data, roll):
     s.grid, s.n_points, s.roll_prob = 4, 256, roll
     b = s.batch(6)
     assert b["points"].shape == (6, 256, 8)
+    on_mask = []
     for i in range(6):
         P = b["points"][i].double().numpy()
         A, B = P[:, :3] - P[:, :3].mean(0), P[:, 3:6] - P[:, 3:6].mean(0)
@@ -185,8 +186,9 @@ def test_surface_points_follow_the_crop_rotation(data, roll):
 
         uv = (P[vis, :2] / (4 / 3) * 32 + 32).astype(int).clip(0, 63)
         mask = binary_dilation(b["ref_mask"][i].numpy() > 0.5)
-        on = mask[uv[:, 1], uv[:, 0]]
-        assert on.mean() > 0.85
+        on_mask.append(mask[uv[:, 1], uv[:, 0]].mean())
+    # A wrong projection puts about the mask's share of the crop (0.2-0.35) on it.
+    assert np.median(on_mask) > 0.9 and min(on_mask) > 0.6
 
 
 def test_train_with_surface_losses(tmp_path, data):

@@ -154,7 +154,11 @@ class Estimator:
         if config.device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError(f"device {config.device!r}: no CUDA device is available here (use --device cpu)")
         backend = get_rotation_backend(
-            config.rotation, weights=config.weights, features=config.features, device=config.device
+            config.rotation,
+            weights=config.weights,
+            features=config.features,
+            fallback=config.fallback,
+            device=config.device,
         )
         est = cls(config, backend)
         est._detector(config.detector or config.default_detector)  # fail early on bad names and options

@@ -91,6 +91,15 @@ def estimation_options(f):
             default=None,
             help="Feature extractor of matching backends (xfeat, aliked-n16, disk, sift, ...).",
         ),
+        click.option(
+            "--fallback",
+            type=click.Choice(["identity", "network", "matches"]),
+            default=None,
+            expose_value=False,
+            callback=_store_meta,
+            help="Fused backend, where the matcher is unsure: the identity (default), the voxel network, "
+            "or the network with the matches that agree with it in 3-D.",
+        ),
         click.option("--device", default="cpu", show_default=True, type=click.Choice(["cpu", "cuda"])),
         click.option(
             "--no-timings",
@@ -115,7 +124,7 @@ def _estimator(weights, detector, rotation, device, no_timings=False, features=N
     meta = click.get_current_context().meta
     return Estimator.from_pretrained(
         weights=weights, rotation=rotation, detector=detector, device=device, record_timings=not no_timings,
-        features=features, detector_ranking=meta.get("dvm.ranking"),
+        features=features, fallback=meta.get("dvm.fallback"), detector_ranking=meta.get("dvm.ranking"),
         detector_weights=meta.get("dvm.detector_weights"), proposal_model=meta.get("dvm.proposal_model"),
         ranker_model=meta.get("dvm.ranker_model"),
         ref_detection="auto" if meta.get("dvm.detect_ref") else "never",
@@ -853,10 +862,14 @@ def bench(
         qc, qp = crop_square(query, (116, 49, 247, 171), S)
         K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
 
+        forget = getattr(est.rotation, "clear_cache", lambda: None)  # time each pair from nothing
+
         def step():
+            forget()
             est.rotation(rc, qc, rp.crop_K(K), qp.crop_K(K))
 
         def full():
+            forget()
             est(ref, query, K=K, bbox=(116, 49, 247, 171), ref_bbox=(114, 44, 237, 172))
 
         label = f"{est.rotation.name} rotation backend"

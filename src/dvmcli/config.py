@@ -14,6 +14,9 @@ class EstimatorConfig:
     rotation: str = "fused"  # rotation backend name (dvmcli.rotation.ROTATIONS)
     weights: str | None = None  # weights path or bundled name for learned rotation backends
     features: str | None = None  # feature extractor for matching backends (dvmcli.features.EXTRACTORS)
+    # fused backend, where the matcher is not confident: "identity", "network" or "matches"
+    # (dvmcli.rotation.fused.FALLBACKS); None: the backend's default (identity)
+    fallback: str | None = None
     detector: str | None = None  # detector name; None: "given" with a box, else default_detector
     default_detector: str = "lite"  # detector used when no box and no --detector is given
     detector_ranking: str | None = None  # lite detector: "both", "prompt" or "reference"; None: its default

@@ -46,20 +46,26 @@ ROTATIONS: Registry[RotationBackend] = Registry("rotation")
 
 
 def get_rotation_backend(
-    name: str, *, weights: str | None = None, features: str | None = None, **kwargs
+    name: str,
+    *,
+    weights: str | None = None,
+    features: str | None = None,
+    fallback: str | None = None,
+    **kwargs,
 ) -> RotationBackend:
     """Instantiate the rotation backend ``name`` (ValueError lists the valid names).
 
     Raises:
-        InputError: ``weights`` or ``features`` given to a backend that does not use
-            it (never silently ignored).
+        InputError: ``weights``, ``features`` or ``fallback`` given to a backend that
+            does not use it (never silently ignored).
     """
     # Importing here registers the built-in backends without import-time cost
     # for users of the registry alone.
     register_builtin_backends()
     factory = ROTATIONS.get(name)
     accepts = getattr(factory, "accepts", frozenset())
-    opts = {k: v for k, v in (("weights", weights), ("features", features)) if v is not None}
+    given = (("weights", weights), ("features", features), ("fallback", fallback))
+    opts = {k: v for k, v in given if v is not None}
     for option in opts:
         if option not in accepts:
             users = ", ".join(

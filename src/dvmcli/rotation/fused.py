@@ -1,15 +1,24 @@
 """The `fused` rotation backend, the default: the learned matcher where its calibrated
-confidence says it is reliable; otherwise the voxel network where it sees a large
-rotation (when that branch is on), else the identity with confidence 0.
+confidence says it is reliable; otherwise a fallback, the identity with confidence 0
+unless asked for one of the network's answers.
 
-Why this order: the matcher (xfeat + LighterGlue, two-view geometry) is exact
-when it holds (median errors of a few degrees on real photos) and its inlier
-count says when it holds. The bundled network is coarse: worse than the
-identity on near views, better on distant ones. On the synth validation split
-no gate on the network's angle (60-170 deg, with or without its confidence)
-kept it from being worse than the identity on pairs 30-60 deg apart, so the
-network branch is off by default (``network_min_angle_deg=None``) until
-weights that pass that check are bundled; the fallback is then the identity.
+Why this order: the matcher (learned features, two-view geometry) is exact when it
+holds (median errors of a few degrees on real photos) and its inlier count says when
+it holds. The bundled network is coarse: worse than the identity on near views,
+better on distant ones. Two network fallbacks exist (``FusionConfig.fallback``):
+
+- ``"network"``: the network alone. On the synth validation split no gate on its
+  angle (60-170 deg, with or without its confidence) kept it from being worse than
+  the identity on pairs 30-60 deg apart.
+- ``"matches"``: the network with the matcher's tentative matches lifted into its
+  voxel frame and added to the WCV solve where they agree in 3-D
+  (:mod:`dvmcli.rotation.lifting`). Better than the network alone on near views,
+  but on unseen test-split objects still worse than the identity at 0-30 and
+  30-60 deg, and on the real sets no better than the identity where it answers
+  (README, "Matches inside the network").
+
+So the default fallback is the identity, until weights that pass that check are
+bundled.
 
 Frames as every backend: ``delta_R`` maps reference-camera coordinates to
 query-camera coordinates.
@@ -17,25 +26,42 @@ query-camera coordinates.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 import torch
 
+from dvmcli.errors import InputError
 from dvmcli.geometry import geodesic_angle_deg
 from dvmcli.rotation import ROTATIONS, RotationEstimate
 
-__all__ = ["FusedRotation", "FusionConfig", "fuse"]
+__all__ = ["FALLBACKS", "FusedRotation", "FusionConfig", "fuse"]
+
+FALLBACKS = ("identity", "matches", "network")
 
 
 @dataclass(frozen=True)
 class FusionConfig:
-    """When each source answers (chosen on the synth validation split)."""
+    """When each source answers (chosen on synth validation splits of train-split objects)."""
 
-    matcher_confidence: float = 0.5  # the matcher answers at or above this calibrated confidence
-    network_min_angle_deg: float | None = None  # the network answers at or above this angle; None: off
+    # The matcher answers at or above this calibrated confidence. 0.25: on 800 textured
+    # validation pairs (128 and 384 px) every threshold from 0.1 to 0.6 was better than
+    # the identity at 0-30 and 30-60 deg, 0.1 and 0.25 had the lowest mean (95.5 deg,
+    # identity 96.5), and the larger answers fewer pairs at equal error
+    # (scripts/choose_matcher_threshold.py).
+    matcher_confidence: float = 0.25
+    # Below it: "identity" (confidence 0), "network" (the voxel network alone) or "matches"
+    # (the network with the matcher's 3-D-consistent matches lifted into WCV; the identity
+    # when too few agree). "identity" is the default: neither network answer beat it on
+    # near views of unseen objects and real photos (module docstring).
+    fallback: str = "identity"
+    network_min_angle_deg: float = 0.0  # the network answers only at or above this angle
     network_confidence_scale: float = 0.5  # the network's confidence is scaled by this (it is coarse)
+
+    def __post_init__(self) -> None:
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"unknown fallback {self.fallback!r}; valid names: {', '.join(FALLBACKS)}")
 
 
 def _network_angle_deg(R: np.ndarray) -> float:
@@ -47,15 +73,25 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
     """Pick the answer from the two estimates (``network`` None: not run), with its source."""
     if matched.confidence >= cfg.matcher_confidence:
         return RotationEstimate(matched.delta_R, matched.confidence, matched.warnings, "matching")
-    use_network = network is not None and cfg.network_min_angle_deg is not None
-    if use_network and _network_angle_deg(network.delta_R) >= cfg.network_min_angle_deg:
+    use_network = network is not None and cfg.fallback != "identity"
+    if cfg.fallback == "matches" and network is not None and network.source != "dvmnet+matches":
+        why = "too few matches agree in 3-D with the voxel network"
+    elif use_network and _network_angle_deg(network.delta_R) < cfg.network_min_angle_deg:
+        why = "the network saw a small rotation"
+    elif use_network:
+        how = (
+            "the voxel network with the matches that agree with it"
+            if cfg.fallback == "matches"
+            else ("the coarse voxel network")
+        )
         return RotationEstimate(
             network.delta_R,
             network.confidence * cfg.network_confidence_scale,
-            ("feature matching was unreliable; rotation from the coarse voxel network", *network.warnings),
-            "dvmnet",
+            (f"feature matching was unreliable; rotation from {how}", *network.warnings),
+            network.source or "dvmnet",
         )
-    why = "the network saw a small rotation" if use_network else "the network branch is off"
+    else:
+        why = "the network branch is off"
     return RotationEstimate(
         np.eye(3), 0.0, (f"feature matching was unreliable and {why}; identity reported",), "identity"
     )
@@ -63,12 +99,11 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
 
 @ROTATIONS.register("fused")
 class FusedRotation:
-    """Default: learned matching where reliable, else the identity (network branch off until it helps)."""
+    """Default: learned matching where reliable, else the fallback (the identity by default)."""
 
     name = "fused"
-    # "weights" is not taken from the command line: the network branch is off by default,
-    # so weights would be silently unused (API users pass fusion= and weights= together).
-    accepts = frozenset({"features"})
+    # --weights names the network's weights, so it needs a network fallback (checked below).
+    accepts = frozenset({"features", "weights", "fallback"})
 
     def __init__(
         self,
@@ -76,32 +111,47 @@ class FusedRotation:
         features: str | None = None,
         device: str = "cpu",
         fusion: FusionConfig | None = None,
+        fallback: str | None = None,
         **_: object,
     ) -> None:
         from dvmcli.rotation.dvmnet import DVMNetRotation
         from dvmcli.rotation.matching import FeatureMatching
 
-        self.matcher = FeatureMatching(features=features)
         self.fusion = fusion or FusionConfig()
+        if fallback is not None:
+            self.fusion = replace(self.fusion, fallback=fallback)
+        if weights is not None and self.fusion.fallback == "identity":
+            raise InputError(
+                "--weights names the voxel network's weights, which the fused backend runs only with "
+                "--fallback network or --fallback matches"
+            )
+        self.matcher = FeatureMatching(features=features)
         self.network = None
         self.input_size = self.matcher.input_size  # the network's crop is resized from this one
         self.weights_name, self.sha256 = self.matcher.weights_name, self.matcher.sha256
-        if self.fusion.network_min_angle_deg is not None:
+        if self.fusion.fallback != "identity":
             self.network = DVMNetRotation(weights=weights, device=device)
             self.weights_name = f"{self.network.weights_name}+{self.matcher.weights_name}"
             self.sha256 = self.network.sha256  # of the learned network; the matcher's are in `dvm info`
 
-    def _network(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
+    def clear_cache(self) -> None:
+        """Forget the matcher's cached crop features."""
+        self.matcher.clear_cache()
+
+    def _network(self, ref_crop, query_crop, K_ref, K_query, matches=None) -> RotationEstimate:
         n = self.network.input_size
         s = n / ref_crop.shape[0]
-        # Corner-origin pixels: resizing by s scales K's first two rows exactly.
+        # Corner-origin pixels: resizing by s scales K's first two rows and the matches exactly.
         A = np.diag([s, s, 1.0])
         small = [cv2.resize(c, (n, n), interpolation=cv2.INTER_AREA) for c in (ref_crop, query_crop)]
-        return self.network(small[0], small[1], A @ K_ref, A @ K_query)
+        if matches is not None:
+            matches = (matches[0] * s, matches[1] * s)
+        return self.network(small[0], small[1], A @ K_ref, A @ K_query, matches=matches)
 
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
-        matched = self.matcher(ref_crop, query_crop, K_ref, K_query)
+        matched, pts = self.matcher.estimate(ref_crop, query_crop, K_ref, K_query)
         network = None
         if self.network is not None and matched.confidence < self.fusion.matcher_confidence:
-            network = self._network(ref_crop, query_crop, K_ref, K_query)
+            use = pts if self.fusion.fallback == "matches" else None
+            network = self._network(ref_crop, query_crop, K_ref, K_query, use)
         return fuse(matched, network, self.fusion)

@@ -9,7 +9,9 @@ share, fitted where the errors are known (:data:`CONFIDENCE_FIT`).
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,7 +35,8 @@ DEFAULT_MAX_KEYPOINTS = 1024  # LighterGlue's cost grows ~quadratically with it;
 CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
 
 
-CASCADE_STOP = 0.5  # a cascade stops at the first extractor this confident (the fusion's threshold)
+FEATURE_CACHE = 4  # crops whose features are kept (per backend), newest first
+CASCADE_STOP = 0.5  # a cascade stops at the first extractor this confident (P(error < 15 deg) >= 0.5)
 
 
 @dataclass(frozen=True)
@@ -97,21 +100,45 @@ class FeatureMatching:
         shas = [s for s in (sha256(f) for f in files) if s]
         self.sha256 = shas[0] if len(shas) == 1 else ("+".join(s[:16] for s in shas) or None)
         self.last_stats: MatchStats | None = None  # of the latest call, for calibration scripts
+        # Features of the latest crops by content: a batch against one reference (folder
+        # mode, several queries of one object) extracts the reference once.
+        self._cache: OrderedDict[tuple, object] = OrderedDict()
+
+    def clear_cache(self) -> None:
+        """Forget the cached crop features (benchmarks time each pair from nothing)."""
+        self._cache.clear()
+
+    def _extract(self, extractor, crop: np.ndarray):
+        digest = hashlib.blake2b(np.ascontiguousarray(crop).data, digest_size=16).digest()
+        key = (id(extractor), crop.shape, digest)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        f = extractor(crop)
+        self._cache[key] = f
+        while len(self._cache) > FEATURE_CACHE:
+            self._cache.popitem(last=False)
+        return f
 
     def _stage(self, extractor, matcher, ref_crop, query_crop, K_ref, K_query):
-        f0, f1 = extractor(ref_crop), extractor(query_crop)
+        f0, f1 = self._extract(extractor, ref_crop), self._extract(extractor, query_crop)
         m = matcher(f0, f1)
         sol = None
+        p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
         if len(m) >= 8:
-            p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
             sol = solve_rotation(p0, p1, K_ref, K_query, self.solver, self.threshold_px, self.seed)
         if sol is not None and not np.all(np.isfinite(sol.R)):
             sol = None
         conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(m))
         return sol, conf, MatchStats((len(f0), len(f1)), len(m), 0 if sol is None else sol.n_inliers,
-                                     "none" if sol is None else sol.model)  # fmt: skip
+                                     "none" if sol is None else sol.model), (p0, p1)  # fmt: skip
 
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
+        return self.estimate(ref_crop, query_crop, K_ref, K_query)[0]
+
+    def estimate(self, ref_crop, query_crop, K_ref, K_query) -> tuple[RotationEstimate, tuple]:
+        """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
+        ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
         best = None
         for extractor, matcher in self.stages:
             cur = self._stage(extractor, matcher, ref_crop, query_crop, K_ref, K_query)
@@ -119,12 +146,12 @@ class FeatureMatching:
                 best = cur
             if best[1] >= CASCADE_STOP:
                 break
-        sol, conf, self.last_stats = best
+        sol, conf, self.last_stats, pts = best
         if sol is None:
             st = self.last_stats
             why = (
                 f"only {st.matches} feature matches" if st.matches < 8 else "no consistent two-view geometry"
             )
-            return RotationEstimate(np.eye(3), 0.0, (f"{why}; rotation unknown",))
+            return RotationEstimate(np.eye(3), 0.0, (f"{why}; rotation unknown",)), pts
         warns = ("few consistent matches; rotation unreliable",) if conf < 0.3 else ()
-        return RotationEstimate(sol.R, conf, warns)
+        return RotationEstimate(sol.R, conf, warns), pts

@@ -15,7 +15,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MeshAsset", "load_obj", "named_meshes", "normalise_mesh", "object_split", "procedural_meshes"]
+__all__ = [
+    "COMPOSED_TRAIN",
+    "TRAIN_NAMED",
+    "MeshAsset",
+    "composed_meshes",
+    "load_obj",
+    "named_meshes",
+    "normalise_mesh",
+    "object_split",
+    "procedural_meshes",
+]
 
 # Named meshes with their own textures or UVs (RENDERING.md); kept for the test split.
 NAMED = {
@@ -30,6 +40,38 @@ NAMED = {
     "bunny": ("bunny.obj", None),
     "mug": ("objects/mug.obj", None),
 }
+
+# More pybullet_data meshes, for the train split only: robot links, toys, parts. None is
+# a test-split mesh or a copy of one (duck_vhacd, lego_vhacd, the urdf mug, teddy_vhacd
+# and table_square are left out for that reason; planes, terrain and scenes too).
+TRAIN_NAMED = {
+    "cube": ("cube.obj", None),
+    "sphere": ("sphere_smooth.obj", None),
+    "tray": ("tray/tray_textured.obj", None),
+    "stone": ("stone.obj", None),
+    "toy-cube": ("toys/cube.obj", None),
+    "shape-sorter": ("toys/shape_sorter.obj", None),
+    "concave-box": ("toys/concave_box.obj", None),
+    "toy-cylinder": ("toys/cylinder.obj", None),
+    "prism": ("toys/prism.obj", None),
+    "table-round": ("table/table.obj", None),
+    "tmotor": ("quadruped/tmotor3.obj", None),
+    "cone": ("racecar/meshes/cone.obj", None),
+    "wheel": ("racecar/meshes/left_front_wheel.obj", None),
+    "hokuyo": ("racecar/meshes/hokuyo.obj", None),
+    **{f"laikago-{n}": (f"laikago/{f}.obj", None) for n, f in (
+        ("chassis", "chassis"), ("upper-leg", "upper_leg_left"), ("lower-leg", "lower_leg3"),
+        ("hip-motor", "hip_motor"))},
+    **{f"{robot}-{part}": (f"{robot}/meshes/{part}.obj", None)
+       for robot in ("a1", "aliengo") for part in ("trunk", "hip", "thigh", "calf")},
+    **{f"cheetah-{n}": (f"mini_cheetah/meshes/mini_{n}.obj", None)
+       for n in ("body", "abad", "upper_link", "lower_link")},
+    **{f"panda-{n}": (f"franka_panda/meshes/visual/{n}.obj", None)
+       for n in ("link1", "link2", "link3", "link4", "link5", "link6", "hand", "finger")},
+    **{f"kuka-link{i}": (f"kuka_iiwa/meshes/link_{i}.obj", None) for i in range(8)},
+}  # fmt: skip
+
+COMPOSED_TRAIN = 400  # composed-primitive objects (composed_meshes) in the train split
 
 
 @dataclass(frozen=True)
@@ -150,11 +192,84 @@ def procedural_meshes(indices, cache: Path) -> list[MeshAsset]:
 
 
 def named_meshes(names, cache: Path) -> list[MeshAsset]:
+    """pybullet_data's named meshes (:data:`NAMED` or :data:`TRAIN_NAMED`) by name (broken ones skipped)."""
     root = data_root()
+    table = {**NAMED, **TRAIN_NAMED}
     out = []
     for n in names:
-        obj, tex = NAMED[n]
+        obj, tex = table[n]
         a = _cached(n, root / obj, root / tex if tex else None, cache)
+        if a is not None:
+            out.append(a)
+    return out
+
+
+def _primitive(kind: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A unit primitive ``(V (N,3), F (M,3))``, outward-facing: box, cylinder, cone or sphere."""
+    if kind == "box":
+        V = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+        F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])  # fmt: skip
+        return V, F
+    if kind == "sphere":
+        rows, cols = 10, 16
+        th, ph = np.meshgrid(np.linspace(0, np.pi, rows + 1), np.linspace(0, 2 * np.pi, cols, endpoint=False),
+                             indexing="ij")  # fmt: skip
+        V = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+        F = []
+        for i in range(rows):
+            for j in range(cols):
+                a, b = i * cols + j, i * cols + (j + 1) % cols
+                F += [[a, a + cols, b], [b, a + cols, b + cols]]
+        return V, np.array(F)
+    n = 20  # cylinder or cone: a ring at each end plus two centre vertices
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    top_r = 1.0 if kind == "cylinder" else float(rng.uniform(0.0, 0.4))
+    ring = np.stack([np.cos(ang), np.sin(ang)], 1)
+    V = np.concatenate([np.c_[ring, -np.ones(n)], np.c_[ring * top_r, np.ones(n)], [[0, 0, -1], [0, 0, 1]]])
+    F = []
+    for j in range(n):
+        k = (j + 1) % n
+        F += [[j, k, n + k], [j, n + k, n + j], [2 * n, k, j], [2 * n + 1, n + j, n + k]]
+    return V, np.array(F)
+
+
+def composed_obj(index: int, dst: Path) -> Path:
+    """Write composed-primitive object ``index`` as an OBJ (deterministic in ``index``).
+
+    Two to four primitives (boxes, cylinders, cones, spheres) with random
+    proportions and orientations, each touching the first: a shape family the
+    procedural meshes lack (flat faces, straight edges, concave joints).
+    """
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng([index, 7919])
+    Vs, Fs, off = [], [], 0
+    for p in range(int(rng.integers(2, 5))):
+        V, F = _primitive(str(rng.choice(["box", "box", "cylinder", "cone", "sphere"])), rng)
+        V = V * rng.uniform(0.15, 0.7, 3)
+        V = V @ Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix().T
+        if p:
+            d = rng.normal(size=3)
+            V = V + d / np.linalg.norm(d) * rng.uniform(0.3, 0.7)
+        Vs.append(V)
+        Fs.append(F + off)
+        off += len(V)
+    V, F = np.concatenate(Vs), np.concatenate(Fs)
+    lines = [f"v {a:.6f} {b:.6f} {c:.6f}" for a, b, c in V] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_text("\n".join(lines) + "\n")
+    return dst
+
+
+def composed_meshes(indices, cache: Path) -> list[MeshAsset]:
+    """Composed-primitive objects (:func:`composed_obj`) by index, normalised like the others."""
+    out = []
+    for i in indices:
+        src = cache / "composed-src" / f"comp-{i:04d}.obj"
+        if not src.exists():
+            composed_obj(i, src)
+        a = _cached(f"comp-{i:04d}", src, None, cache)
         if a is not None:
             out.append(a)
     return out
@@ -163,11 +278,13 @@ def named_meshes(names, cache: Path) -> list[MeshAsset]:
 def object_split(split: str) -> tuple[list[int], list[str]]:
     """The fixed object split: procedural indices and named meshes per split.
 
-    ``train``: procedural 000-799. ``test``: procedural 800-999 and every
-    named mesh (duck, mug, teddy, ...). The two never share an object.
+    ``train``: procedural 000-799, the :data:`TRAIN_NAMED` meshes and (not
+    returned here) :data:`COMPOSED_TRAIN` composed-primitive objects.
+    ``test``: procedural 800-999 and every :data:`NAMED` mesh (duck, mug,
+    teddy, ...). The two never share an object.
     """
     if split == "train":
-        return list(range(0, 800)), []
+        return list(range(0, 800)), list(TRAIN_NAMED)
     if split == "test":
         return list(range(800, 1000)), list(NAMED)
     raise ValueError(f"unknown split {split!r}; valid names: test, train")

@@ -30,7 +30,14 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from dvmcli.synth.assets import MeshAsset, named_meshes, object_split, procedural_meshes
+from dvmcli.synth.assets import (
+    COMPOSED_TRAIN,
+    MeshAsset,
+    composed_meshes,
+    named_meshes,
+    object_split,
+    procedural_meshes,
+)
 from dvmcli.synth.render import Light, Renderer
 
 __all__ = [
@@ -419,15 +426,30 @@ def _run(job: tuple[str, int]):
 
 
 def select_objects(cfg: SynthConfig, cache: Path) -> list[MeshAsset]:
-    """``cfg.objects`` objects of the split, the same ones for the same seed."""
+    """``cfg.objects`` objects of the split, the same ones for the same seed.
+
+    Test: every named mesh, then procedural ones in a seeded order. Train: a
+    seeded order over all three kinds (procedural, named, composed primitives).
+    """
     proc, named = object_split(cfg.split)
     rng = np.random.default_rng([cfg.seed, 0])
-    order = rng.permutation(len(proc))
-    assets = named_meshes(named, cache) if named else []
-    for i in order:
+    if cfg.split == "test":
+        pool = [("proc", int(i)) for i in rng.permutation(len(proc))]
+        assets = named_meshes(named, cache)
+    else:
+        kinds = [("proc", i) for i in range(len(proc))] + [("named", n) for n in named]
+        kinds += [("comp", i) for i in range(COMPOSED_TRAIN)]
+        pool = [kinds[int(i)] for i in rng.permutation(len(kinds))]
+        assets = []
+    for kind, key in pool:
         if len(assets) >= cfg.objects:
             break
-        assets += procedural_meshes([proc[int(i)]], cache)
+        if kind == "proc":
+            assets += procedural_meshes([proc[key]], cache)
+        elif kind == "named":
+            assets += named_meshes([key], cache)
+        else:
+            assets += composed_meshes([key], cache)
     return assets[: cfg.objects]
 
 
