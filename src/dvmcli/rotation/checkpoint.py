@@ -123,7 +123,7 @@ def load_model(path_or_name: str | os.PathLike, config: str | DVMNetConfig | Non
     else:
         meta = _metadata(rw.path)
         cfg = config_from_dict(json.loads(meta[META_KEY])) if META_KEY in meta else _infer_config(sd)
-    model = DVMNet(cfg)
+    model = DVMNet(cfg, pretrained_stem=False)  # the checkpoint holds the stem
     load_official_state_dict(model, sd)
     model.weights_name, model.sha256 = rw.name, rw.sha256
     return model.to(device).eval()

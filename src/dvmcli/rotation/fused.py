@@ -48,7 +48,7 @@ class FusionConfig:
     # The matcher answers at or above this calibrated confidence. 0.25: on 800 textured
     # validation pairs (128 and 384 px) every threshold from 0.1 to 0.6 was better than
     # the identity at 0-30 and 30-60 deg, 0.1 and 0.25 had the lowest mean (95.5 deg,
-    # identity 96.5), and the larger answers fewer pairs at equal error
+    # identity 98.0), and the larger answers fewer pairs at equal error
     # (scripts/choose_matcher_threshold.py).
     matcher_confidence: float = 0.25
     # Below it: "identity" (confidence 0), "network" (the voxel network alone) or "matches"

@@ -318,10 +318,10 @@ class XFeatStem(nn.Module):
 class Encoder(nn.Module):
     """CroCo's encoder: patch embedding, RoPE ViT blocks, final norm (no absolute embedding)."""
 
-    def __init__(self, cfg: DVMNetConfig, rope: RoPE2D) -> None:
+    def __init__(self, cfg: DVMNetConfig, rope: RoPE2D, pretrained_stem: bool = True) -> None:
         super().__init__()
         if cfg.stem == "xfeat":
-            self.patch_embed: nn.Module = XFeatStem(cfg.enc_dim)
+            self.patch_embed: nn.Module = XFeatStem(cfg.enc_dim, pretrained=pretrained_stem)
         elif cfg.stem == "conv":
             self.patch_embed = ConvStem(cfg.enc_dim)
         else:
@@ -361,12 +361,13 @@ class DVMNet(nn.Module):
     ImageNet-normalised crops returns a :class:`ModelOutput` with ``rotation``
     ``(B, 3, 3)`` (reference camera -> query camera) and the intermediates."""
 
-    def __init__(self, cfg: DVMNetConfig = CONFIGS["croco-b"]) -> None:
+    def __init__(self, cfg: DVMNetConfig = CONFIGS["croco-b"], pretrained_stem: bool = True) -> None:
+        # pretrained_stem=False: a checkpoint will overwrite the stem, so its wheel is not read.
         super().__init__()
         self.cfg = cfg
         n, C = cfg.grid, cfg.voxel_channels
         self.rope = RoPE2D(cfg.rope_freq)
-        self.backbone = Encoder(cfg, self.rope)
+        self.backbone = Encoder(cfg, self.rope, pretrained_stem)
         self.cross_att_blocks_src = nn.ModuleList(
             CrossBlock(cfg.enc_dim, cfg.cross_heads, cfg.mlp_ratio, self.rope) for _ in range(cfg.cross_depth)
         )
