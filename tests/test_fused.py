@@ -192,7 +192,7 @@ def test_the_identity_fallback_says_why():
     on = fuse(est(20, 0.1), est(40, 0.6), FusionConfig(fallback="network", network_min_angle_deg=100.0))
     off = fuse(est(20, 0.1), None, FusionConfig(fallback="identity"))
     assert "network saw a small rotation" in on.warnings[0]
-    assert "network branch is off" in off.warnings[0]
+    assert "the fallback is the identity" in off.warnings[0]
 
 
 def test_fallback_and_weights_options_are_checked():

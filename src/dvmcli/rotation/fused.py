@@ -91,7 +91,7 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
             network.source or "dvmnet",
         )
     else:
-        why = "the network branch is off"
+        why = "the fallback is the identity (--fallback network or matches asks the voxel network)"
     return RotationEstimate(
         np.eye(3), 0.0, (f"feature matching was unreliable and {why}; identity reported",), "identity"
     )
