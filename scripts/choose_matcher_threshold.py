@@ -4,8 +4,9 @@
 
 Each VAL_DIR is a `dvm synth` folder of train-split objects (never the test
 split). Every extractor of the cascade runs on every pair (ground-truth
-boxes), so the cascade's answer for any threshold is known: the first stage
-where it is at least ``CASCADE_STOP`` confident, else the more confident one.
+boxes), so the cascade's answer for any threshold is known (``cascade_pick``,
+the backend's own rule: the first stage at ``CASCADE_STOP``, else the most
+confident).
 For each threshold the fused default answers that rotation where its
 confidence reaches the threshold and the identity elsewhere. The script
 prints mean error and the per-bin means beside the identity. Among the
@@ -28,7 +29,7 @@ from rich.progress import track
 from dvmcli.api import Estimator
 from dvmcli.config import EstimatorConfig
 from dvmcli.geometry import geodesic_angle_deg
-from dvmcli.rotation.matching import CASCADE_STOP, DEFAULT_FEATURES, FeatureMatching
+from dvmcli.rotation.matching import DEFAULT_FEATURES, FeatureMatching, cascade_pick
 
 BINS = ((0, 30), (30, 60), (60, 90), (90, 120), (120, 181))
 TIE_DEG = 0.1  # means closer than this count as equal
@@ -55,20 +56,9 @@ def collect(folders: list[Path], names: list[str]) -> list[dict]:
     return out
 
 
-def cascade(stages: list[tuple[float, float]]) -> tuple[float, float]:
-    """(confidence, error) of the cascade: the first stage at CASCADE_STOP, else the most confident."""
-    best = None
-    for st in stages:
-        if best is None or st[0] > best[0]:
-            best = st
-        if best[0] >= CASCADE_STOP:
-            break
-    return best
-
-
 def table(recs: list[dict]) -> list[dict]:
     angle = np.array([r["angle"] for r in recs])
-    cc = np.array([cascade(r["stages"]) for r in recs])
+    cc = np.array([cascade_pick(r["stages"], lambda st: st[0]) for r in recs])  # (confidence, error)
     rows = []
     for t in THRESHOLDS:
         err = np.where(cc[:, 0] >= t, cc[:, 1], angle)

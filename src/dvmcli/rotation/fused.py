@@ -79,11 +79,9 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
     elif use_network and _network_angle_deg(network.delta_R) < cfg.network_min_angle_deg:
         why = "the network saw a small rotation"
     elif use_network:
-        how = (
-            "the voxel network with the matches that agree with it"
-            if cfg.fallback == "matches"
-            else ("the coarse voxel network")
-        )
+        how = "the coarse voxel network"
+        if cfg.fallback == "matches":
+            how = "the voxel network with the matches that agree with it"
         return RotationEstimate(
             network.delta_R,
             network.confidence * cfg.network_confidence_scale,

@@ -22,6 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+
+from dvmcli.geometry import special_procrustes, weighted_procrustes
 
 __all__ = ["LiftConfig", "front_depth", "lift_pixels", "lifted_inliers", "solve_with_matches"]
 
@@ -77,20 +80,10 @@ def lift_pixels(uv: np.ndarray, occupancy: np.ndarray, size: int, n: int) -> np.
     return np.concatenate([xy, zf[col[:, 1] * n + col[:, 0]][:, None]], axis=1)
 
 
-def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``R`` minimising ``sum |R (a - a_mean) - (b - b_mean)|^2`` for ``(M, 3)`` points (reflection fixed)."""
-    H = (a - a.mean(0)).T @ (b - b.mean(0))
-    return _rotation_from_H(H)
-
-
 def _rotation_from_H(H: np.ndarray) -> np.ndarray:
-    """The WCV step's SVD: ``R = V U^T`` of ``H = U S V^T``, with the reflection fix."""
-    U, _, Vt = np.linalg.svd(H)
-    V = Vt.T
-    R = V @ U.T
-    if np.linalg.det(R) < 0:
-        R = V @ np.diag([1.0, 1.0, -1.0]) @ U.T
-    return R
+    """The WCV step's rotation for a cross-covariance ``H = sum x y^T`` ``(3, 3)``: the closest
+    rotation to ``H^T`` (``R x ~ y``), reflection fixed (:func:`dvmcli.geometry.special_procrustes`)."""
+    return special_procrustes(torch.from_numpy(np.ascontiguousarray(H.T, np.float64))).numpy()
 
 
 def lifted_inliers(a: np.ndarray, b: np.ndarray, R_prior: np.ndarray, cfg: LiftConfig) -> np.ndarray:
@@ -102,19 +95,16 @@ def lifted_inliers(a: np.ndarray, b: np.ndarray, R_prior: np.ndarray, cfg: LiftC
     outliers it is meant to find).
     """
     M = len(a)
-    hyps = [np.asarray(R_prior, np.float64)]
-    if M >= 3:
+    hyps = np.asarray(R_prior, np.float64)[None]
+    if M >= 3 and cfg.iterations:
         rng = np.random.default_rng(cfg.seed)
-        for _ in range(cfg.iterations):
-            i = rng.choice(M, 3, replace=False)
-            hyps.append(_kabsch(a[i], b[i]))
-    best = np.zeros(M, bool)
-    for R in hyps:
-        r = b - a @ R.T
-        inl = np.linalg.norm(r - np.median(r, axis=0), axis=1) < cfg.inlier_voxels
-        if inl.sum() > best.sum():
-            best = inl
-    return best
+        idx = np.stack([rng.choice(M, 3, replace=False) for _ in range(cfg.iterations)])  # (I, 3)
+        # All 3-point Kabsch solves in one batch (centred on each triple's means).
+        R3, _ = weighted_procrustes(torch.from_numpy(a[idx]), torch.from_numpy(b[idx]), center="unweighted")
+        hyps = np.concatenate([hyps, R3.numpy()])
+    r = b[None] - a[None] @ hyps.transpose(0, 2, 1)  # (H, M, 3) residuals of every hypothesis
+    inl = np.linalg.norm(r - np.median(r, axis=1, keepdims=True), axis=2) < cfg.inlier_voxels
+    return inl[int(np.argmax(inl.sum(1)))]  # the first hypothesis with the most inliers, as before
 
 
 def solve_with_matches(

@@ -12,14 +12,25 @@ from __future__ import annotations
 import hashlib
 import math
 from collections import OrderedDict
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 from dvmcli.rotation import ROTATIONS, RotationEstimate
 from dvmcli.rotation.two_view import solve_rotation
 
-__all__ = ["CONFIDENCE_FIT", "DEFAULT_FEATURES", "FeatureMatching", "MatchStats", "matching_confidence"]
+__all__ = [
+    "CONFIDENCE_FIT",
+    "DEFAULT_FEATURES",
+    "FeatureMatching",
+    "MatchStats",
+    "cascade_pick",
+    "matching_confidence",
+]
+
+T = TypeVar("T")
 
 DEFAULT_FEATURES = "xfeat,aliked-n16"  # fast XFeat first; ALIKED where XFeat is not confident
 # Crop side per extractor: learned features see small objects better upsampled;
@@ -35,8 +46,21 @@ DEFAULT_MAX_KEYPOINTS = 1024  # LighterGlue's cost grows ~quadratically with it;
 CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
 
 
-FEATURE_CACHE = 4  # crops whose features are kept (per backend), newest first
+FEATURE_CACHE = 4  # features of this many of the latest crops are kept (per backend)
 CASCADE_STOP = 0.5  # a cascade stops at the first extractor this confident (P(error < 15 deg) >= 0.5)
+
+
+def cascade_pick(results: Iterable[T], confidence: Callable[[T], float]) -> T:
+    """A cascade's answer: the first result at least :data:`CASCADE_STOP` confident,
+    else the most confident (the earliest on ties). ``results`` is consumed lazily,
+    so the stages after the one that stops are never run."""
+    best = None
+    for cur in results:
+        if best is None or confidence(cur) > confidence(best):
+            best = cur
+        if confidence(best) >= CASCADE_STOP:
+            break
+    return best
 
 
 @dataclass(frozen=True)
@@ -139,14 +163,8 @@ class FeatureMatching:
     def estimate(self, ref_crop, query_crop, K_ref, K_query) -> tuple[RotationEstimate, tuple]:
         """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
         ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
-        best = None
-        for extractor, matcher in self.stages:
-            cur = self._stage(extractor, matcher, ref_crop, query_crop, K_ref, K_query)
-            if best is None or cur[1] > best[1]:
-                best = cur
-            if best[1] >= CASCADE_STOP:
-                break
-        sol, conf, self.last_stats, pts = best
+        runs = (self._stage(ex, m, ref_crop, query_crop, K_ref, K_query) for ex, m in self.stages)
+        sol, conf, self.last_stats, pts = cascade_pick(runs, lambda run: run[1])
         if sol is None:
             st = self.last_stats
             why = (
