@@ -17,17 +17,31 @@ from dvmcli.detect.lite import (
     IN_CHANNELS,
     RANK_FEATURES,
     RANKINGS,
+    TARGET_IN_CHANNELS,
+    AppearanceHead,
     LiteConfig,
     LiteDetector,
     ProposalHead,
+    TargetHead,
+    best_descriptor_map,
+    colour_backprojection,
+    colour_histogram,
     decode,
     nms,
+    target_inputs,
     working_shape,
 )
 from dvmcli.detect.prompt import colour_likelihood, colour_table, parse_prompt
 from dvmcli.eval.metrics import box_iou
 from dvmcli.synth.dataset import SynthConfig, synthesise
-from dvmcli.train.detector import centernet_targets, fit_logistic, fit_rankers, head_loss, train_head
+from dvmcli.train.detector import (
+    centernet_targets,
+    fit_logistic,
+    fit_rankers,
+    head_loss,
+    train_head,
+    train_target_head,
+)
 from tests.conftest import EXAMPLES
 
 
@@ -123,6 +137,79 @@ def test_logistic_fit_recovers_a_separating_direction(rng):
     for name, used in RANKINGS.items():
         unused = [i for i, f in enumerate(RANK_FEATURES) if f not in used]
         assert torch.all(rankers[f"{name}.w"][unused] == 0)
+
+
+# ------------------------------------------------------- the target head
+def test_best_descriptor_map_is_each_cells_best_cosine(rng):
+    desc = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(64, 5, 6))).float(), dim=0)
+    ref = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(7, 64))).float(), dim=1)
+    got = best_descriptor_map(desc, ref)
+    want = np.array([[max(float(r @ desc[:, i, j]) for r in ref) for j in range(6)] for i in range(5)])
+    assert got.shape == (1, 5, 6)
+    np.testing.assert_allclose(got[0].numpy(), want, atol=1e-5)
+    assert torch.equal(best_descriptor_map(desc, ref[:0]), torch.zeros(1, 5, 6))
+
+
+def test_colour_backprojection_marks_the_references_colours():
+    img = np.zeros((16, 32, 3), np.uint8)
+    img[:, :16] = (220, 30, 30)
+    img[:, 16:] = (30, 40, 220)
+    ref = np.full((8, 8, 3), (220, 30, 30), np.uint8)
+    bp = colour_backprojection(img, colour_histogram(ref, np.ones((8, 8))))
+    assert bp.shape == (2, 4) and bp.dtype == np.float32
+    # Red is all of the reference and half of the image: ratio 1 / (1 + 0.5); blue is not in the reference.
+    np.testing.assert_allclose(bp[:, :2], 2 / 3, atol=1e-4)
+    np.testing.assert_allclose(bp[:, 2:], 0.0, atol=1e-6)
+
+
+def test_target_inputs_carry_the_references_cosine(rng):
+    B, D, h, w = 2, 64, 4, 5
+    inp, out = torch.randn(B, IN_CHANNELS, h, w), torch.randn(B, 6, h, w)
+    app = torch.randn(B, D, h, w)
+    emb = torch.nn.functional.normalize(torch.randn(B, D), dim=1)
+    x = target_inputs(inp, out, app, emb, torch.rand(B, 1, h, w), torch.rand(B, 1, h, w))
+    assert x.shape == (B, TARGET_IN_CHANNELS, h, w)
+    cos = (torch.nn.functional.normalize(app, dim=1) * emb[:, :, None, None]).sum(1)
+    torch.testing.assert_close(x[:, IN_CHANNELS + 6], cos)
+    assert TargetHead(width=16)(x).shape == (B, 6, h, w)
+
+
+def test_target_head_learns_which_object_is_the_reference():
+    """Two identical-looking blobs per scene; only the reference's correlation says which is the
+    target. The head must learn to follow it (held-out peak on the target)."""
+    torch.manual_seed(0)
+    g = 16
+    scenes, items = [], []
+    rng = np.random.default_rng(0)
+    for s in range(24):
+        x = torch.randn(IN_CHANNELS, g, g) * 0.1
+        spots = [(int(rng.integers(2, 6)), int(rng.integers(2, 6))), (int(rng.integers(10, 14)),
+                 int(rng.integers(10, 14)))]  # fmt: skip
+        for r, c in spots:
+            x[:, r - 1 : r + 2, c - 1 : c + 2] += 1.0
+        scenes.append(x)
+        for r, c in spots:
+            lab = np.zeros((g * 8, g * 8), np.uint8)
+            lab[(r - 1) * 8 : (r + 2) * 8, (c - 1) * 8 : (c + 2) * 8] = 1
+            best = torch.zeros(1, g, g)
+            best[0, r - 1 : r + 2, c - 1 : c + 2] = 1.0  # the reference matches this blob only
+            items.append({"index": 2 * s, "emb": torch.nn.functional.normalize(torch.ones(64), dim=0),
+                          "best": best.half(), "colour": torch.zeros(1, g, g).half(),
+                          "targets": centernet_targets(lab, g, g)})  # fmt: skip
+    inputs = torch.stack([v for x in scenes for v in (x, x)]).half()  # (full, zoom) per scene, as cached
+    det = LiteDetector(head=ProposalHead(width=16), appearance=AppearanceHead(), pretrained=False)
+    head, log = train_target_head(det, items, inputs, steps=200, batch=8, lr=5e-3, val_share=0.25)
+    assert log["val"][-1]["peak_hit"] >= 0.8, log["val"]
+    assert log["pairs"]["val"] >= 2 and log["best_step"] in {v["step"] for v in log["val"]}
+
+
+def test_rankers_fitted_before_new_features_weigh_them_zero():
+    old = {"both.w": torch.ones(len(RANK_FEATURES) - 2), "both.b": torch.tensor(0.5)}
+    det = LiteDetector(head=ProposalHead(width=16), ranker=old, pretrained=False)
+    assert det.ranker["both.w"].shape == (len(RANK_FEATURES),) and det.ranker["both.w"][-2:].sum() == 0
+    feats = np.zeros((1, len(RANK_FEATURES)))
+    feats[0, -2:] = 100.0
+    np.testing.assert_allclose(det.rank(feats, "both"), 1 / (1 + np.exp(-0.5)))
 
 
 def test_config_and_registry_validate():
@@ -268,19 +355,29 @@ def test_eval_compares_detected_and_given_boxes(scenes, tmp_path):
 
 def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
     out = tmp_path / "det.safetensors"
-    args = ["--steps", "5", "--batch", "4", "--rank-pairs", "6", "--app-steps", "5", "--app-pairs", "6"]
+    args = ["--steps", "5", "--batch", "4", "--rank-pairs", "6", "--app-steps", "5", "--app-pairs", "6",
+            "--target-steps", "5", "--target-pairs", "6"]  # fmt: skip
     r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(out), *args])
     assert r.exit_code == 0, r.output
     det = LiteDetector(weights=str(out))
     assert det.weights_name == "det.safetensors" and len(det.sha256) == 64 and "both.w" in det.ranker
     assert det.appearance is not None and det.similarity_index == RANK_FEATURES.index("appearance")
+    assert det.target is not None
+    p = _pairs(scenes)[0]
+    q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
+    ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
+    boxes, feats, _ = det.proposals(q, p["prompt"], ref, p["ref_bbox"])
+    t_iou = feats[:, RANK_FEATURES.index("target_iou")]
+    assert len(boxes) and np.all((t_iou > 0) & (t_iou <= 1))  # the target head's features are filled in
     again = tmp_path / "again.safetensors"  # rankers only, the heads kept
     r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(again), "--steps", "0",
-                                 "--app-steps", "0", "--rank-pairs", "6", "--init", str(out)])  # fmt: skip
+                                 "--app-steps", "0", "--target-steps", "0", "--rank-pairs", "6",
+                                 "--init", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
     from safetensors.torch import load_file
 
     a, b = load_file(out), load_file(again)
+    assert any(k.startswith("tgt.") for k in a)
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("rank."))
     r = CliRunner().invoke(cli, ["train-detector", str(tmp_path), "-o", str(out)])
     assert r.exit_code == 2 and "not a `dvm synth --scenes` folder" in r.output

@@ -727,15 +727,19 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
               help="Appearance-head steps; 0 keeps the one of --init.")  # fmt: skip
 @click.option("--app-pairs", type=click.IntRange(1), default=4000, show_default=True,
               help="Scene pairs the appearance head learns from.")  # fmt: skip
+@click.option("--target-steps", type=click.IntRange(0), default=3000, show_default=True,
+              help="Target-head steps (proposals of the reference's object); 0 keeps --init's.")  # fmt: skip
+@click.option("--target-pairs", type=click.IntRange(1), default=8000, show_default=True,
+              help="Scene pairs the target head learns from.")  # fmt: skip
 @click.option("--init", default=None, help="Start from these lite-detector weights (path or bundled name).")
 @click.option("--cache", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Cache file of the head's inputs: read if it exists, else written.")  # fmt: skip
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
               help="torch threads; 0: default.")  # fmt: skip
-def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs, init,
-                   cache, seed, threads) -> None:  # fmt: skip
-    """Train the lite detector (proposal head, appearance head, rankers) on `dvm synth --scenes` folders."""
+def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs,
+                   target_steps, target_pairs, init, cache, seed, threads) -> None:  # fmt: skip
+    """Train the lite detector (proposal, appearance and target heads, rankers) on `dvm synth --scenes`."""
     import torch
 
     from dvmcli.train.detector import train_lite_detector
@@ -754,7 +758,8 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
 
         try:
             summary = train_lite_detector(list(scenes), output, steps, batch, lr, time_budget, rank_pairs,
-                                          seed, init, cache, app_steps, app_pairs, tick)  # fmt: skip
+                                          seed, init, cache, app_steps, app_pairs, target_steps,
+                                          target_pairs, tick)  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
     _console().print(json.dumps(summary, indent=1))

@@ -41,11 +41,16 @@ __all__ = [
     "IN_CHANNELS",
     "RANK_FEATURES",
     "RANKINGS",
+    "TARGET_IN_CHANNELS",
     "LiteConfig",
     "LiteDetector",
     "ProposalHead",
+    "TargetHead",
+    "best_descriptor_map",
+    "colour_backprojection",
     "decode",
     "head_inputs",
+    "target_inputs",
 ]
 
 DEFAULT_WEIGHTS = "detector-lite"
@@ -55,12 +60,17 @@ REF_SIZES = (64, 128, 192)  # reference crop sides, px: the object spans about 5
 HIST_BINS = (8, 3, 3)  # hue, saturation, value bins of the colour histograms
 # The ranking's inputs, in order; each ranking uses a subset (the paper's ablation).
 RANK_FEATURES = ("objectness", "colour", "similarity", "histogram", "chamfer", "mutual", "appearance", "fill",
-                 "coverage")  # fmt: skip
+                 "coverage", "target", "target_iou")  # fmt: skip
 RANKINGS = {
     "prompt": ("objectness", "colour", "fill", "coverage"),  # what the prompt and the proposal head say
-    "reference": ("similarity", "histogram", "chamfer", "mutual", "appearance"),  # the reference alone
+    # the reference alone
+    "reference": ("similarity", "histogram", "chamfer", "mutual", "appearance", "target", "target_iou"),
     "both": RANK_FEATURES,
 }
+# The target head's inputs: the proposal head's inputs and outputs, then the reference's
+# correlation with each cell (appearance cosine, best raw-descriptor cosine, colour
+# back-projection) and the elementwise product of the cell's and the reference's embeddings.
+TARGET_IN_CHANNELS = IN_CHANNELS + 6 + 3 + 64
 
 
 @dataclass(frozen=True)
@@ -73,6 +83,7 @@ class LiteConfig:
     min_peak: float = 0.02  # heatmap peaks below this are no proposal
     nms_iou: float = 0.6  # proposals overlapping a better one more than this are dropped
     refine: bool = True  # also propose each box's foreground extent (see LiteDetector._refined)
+    target_proposals: int = 6  # the target head's best peaks added as proposals (0: none; needs a reference)
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is
     # used too unless a proposal's appearance cosine beats the whole query's by this much (None: never).
     whole_image_margin: float | None = 0.1
@@ -98,10 +109,11 @@ class ProposalHead(nn.Module):
     cells (248 working px) without losing resolution.
     """
 
-    def __init__(self, width: int = 64, dilations: tuple[int, ...] = (1, 2, 4, 8, 1)):
+    def __init__(self, width: int = 64, dilations: tuple[int, ...] = (1, 2, 4, 8, 1),
+                 in_channels: int = IN_CHANNELS):  # fmt: skip
         super().__init__()
         layers: list[nn.Module] = []
-        c = IN_CHANNELS
+        c = in_channels
         for d in dilations:
             layers += [nn.Conv2d(c, width, 3, padding=d, dilation=d), nn.GroupNorm(8, width), nn.ReLU()]
             c = width
@@ -113,6 +125,57 @@ class ProposalHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(self.body(x))
+
+
+class TargetHead(ProposalHead):
+    """Proposals of one object, the reference's: a Siamese ProposalHead (SiamFC's idea, CenterNet's outputs).
+
+    Input ``(B, TARGET_IN_CHANNELS, h, w)`` (:func:`target_inputs`); output ``(B, 6, h, w)``
+    as :class:`ProposalHead`'s, but the heatmap peaks at the centre of the reference's
+    object only and the foreground is that object's. Its context (a 31-cell receptive
+    field) lets it weigh a cell's resemblance to the reference against its neighbours'.
+    """
+
+    def __init__(self, width: int = 64, dilations: tuple[int, ...] = (1, 2, 4, 8, 1)):
+        super().__init__(width, dilations, in_channels=TARGET_IN_CHANNELS)
+
+
+def target_inputs(inp: torch.Tensor, out: torch.Tensor, app: torch.Tensor, ref_emb: torch.Tensor,
+                  best_desc: torch.Tensor, colour: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    """The target head's input ``(B, TARGET_IN_CHANNELS, h, w)``.
+
+    ``inp`` ``(B, IN_CHANNELS, h, w)`` head inputs, ``out`` ``(B, 6, h, w)`` the proposal head's
+    output, ``app`` ``(B, D, h, w)`` the appearance head's cell embeddings (any norm),
+    ``ref_emb`` ``(B, D)`` the reference's unit pooled embedding, ``best_desc`` and ``colour``
+    ``(B, 1, h, w)`` from :func:`best_descriptor_map` and :func:`colour_backprojection`.
+    """
+    app = F.normalize(app, dim=1)
+    prod = app * ref_emb[:, :, None, None]
+    # sqrt(D) brings the product of two unit vectors' entries to about unit scale.
+    return torch.cat([inp, out, prod.sum(1, keepdim=True), best_desc, colour, prod * app.shape[1] ** 0.5], 1)
+
+
+def best_descriptor_map(desc: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:
+    """``desc`` ``(64, h, w)`` unit XFeat descriptors, ``ref_cells`` ``(M, 64)`` -> ``(1, h, w)``:
+    each cell's best cosine to a reference foreground cell (0 with no reference cells)."""
+    h, w = desc.shape[-2:]
+    if not len(ref_cells):
+        return desc.new_zeros(1, h, w)
+    return (ref_cells.to(desc.dtype) @ desc.flatten(1)).max(0).values.view(1, h, w)
+
+
+def colour_backprojection(image: np.ndarray, ref_hist: np.ndarray) -> np.ndarray:
+    """``(H/8, W/8)`` float32 in [0, 1]: how much more common each cell's colours are on the
+    reference's object than in this image (Swain and Ballard's ratio histogram).
+
+    ``image`` ``(H, W, 3)`` uint8 RGB, H and W multiples of 8; ``ref_hist`` from :func:`colour_histogram`.
+    """
+    idx = _hist_index(image)
+    here = np.bincount(idx, minlength=len(ref_hist)) / idx.size
+    ratio = ref_hist / (ref_hist + here + 1e-6)
+    per_px = ratio[idx].reshape(image.shape[:2]).astype(np.float32)
+    cells = (image.shape[1] // STRIDE, image.shape[0] // STRIDE)
+    return cv2.resize(per_px, cells, interpolation=cv2.INTER_AREA)
 
 
 class AppearanceHead(nn.Module):
@@ -208,11 +271,16 @@ def _to_tensor(image: np.ndarray) -> torch.Tensor:
 
 def colour_histogram(image: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Weighted HSV histogram of ``(H, W, 3)`` uint8 RGB, normalised to sum 1, ``(prod(HIST_BINS),)``."""
+    idx = _hist_index(image)
+    hist = np.bincount(idx, weights=weights.reshape(-1).astype(np.float64), minlength=int(np.prod(HIST_BINS)))
+    return hist / max(hist.sum(), 1e-9)
+
+
+def _hist_index(image: np.ndarray) -> np.ndarray:
+    """Each pixel's bin of :data:`HIST_BINS`, ``(H * W,)`` int64."""
     hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).reshape(-1, 3).astype(np.int64)
     hb, sb, vb = HIST_BINS
-    idx = (hsv[:, 0] * hb // 180) * sb * vb + (hsv[:, 1] * sb // 256) * vb + hsv[:, 2] * vb // 256
-    hist = np.bincount(idx, weights=weights.reshape(-1).astype(np.float64), minlength=hb * sb * vb)
-    return hist / max(hist.sum(), 1e-9)
+    return (hsv[:, 0] * hb // 180) * sb * vb + (hsv[:, 1] * sb // 256) * vb + hsv[:, 2] * vb // 256
 
 
 @dataclass
@@ -229,6 +297,23 @@ class _RefScale:
 class _Reference:
     scales: list[_RefScale] = field(default_factory=list)
 
+    @property
+    def cells(self) -> torch.Tensor:
+        """``(M, 64)`` foreground descriptors of every scale."""
+        return torch.cat([s.cells for s in self.scales])
+
+    @property
+    def hist(self) -> np.ndarray:
+        """The scales' mean colour histogram."""
+        return np.mean([s.hist for s in self.scales], axis=0)
+
+    @property
+    def embedding(self) -> torch.Tensor | None:
+        """``(D,)`` unit mean of the scales' pooled embeddings; None without an appearance head."""
+        if any(s.embedding is None for s in self.scales):
+            return None
+        return F.normalize(torch.stack([s.embedding for s in self.scales]).mean(0), dim=0)
+
 
 @DETECTORS.register("lite", help="class-agnostic proposals on XFeat, ranked by prompt colour and reference")
 class LiteDetector:
@@ -238,7 +323,8 @@ class LiteDetector:
 
     def __init__(self, config: LiteConfig | None = None, head: ProposalHead | None = None,
                  ranker: dict[str, torch.Tensor] | None = None, pretrained: bool = True,
-                 appearance: AppearanceHead | None = None, **overrides) -> None:  # fmt: skip
+                 appearance: AppearanceHead | None = None, target: TargetHead | None = None,
+                 **overrides) -> None:  # fmt: skip
         """``overrides`` replace fields of ``config`` (``ranking="prompt"``, ``weights=PATH``)."""
         from dataclasses import replace
 
@@ -249,6 +335,7 @@ class LiteDetector:
         self.extractor = get_extractor("xfeat", pretrained=pretrained)
         self.head = head or ProposalHead()
         self.appearance: AppearanceHead | None = appearance
+        self.target: TargetHead | None = target
         self.weights_name, self.sha256 = "random", ""
         if head is None and pretrained:
             rw = resolve_weights(self.config.weights)
@@ -264,12 +351,21 @@ class LiteDetector:
             if app_state:
                 self.appearance = AppearanceHead(dim=int(app_state["net.4.weight"].shape[0]))
                 self.appearance.load_state_dict(app_state)
+            tgt_state = {k[4:]: v for k, v in state.items() if k.startswith("tgt.")}
+            if tgt_state:
+                self.target = TargetHead(width=int(tgt_state["out.weight"].shape[1]))
+                self.target.load_state_dict(tgt_state)
             self.weights_name, self.sha256 = rw.name, rw.sha256
         self.head.eval()
-        if self.appearance is not None:
-            self.appearance.eval()
+        for part in (self.appearance, self.target):
+            if part is not None:
+                part.eval()
         # Ranking: per ranking name, weights over RANK_FEATURES (0 where unused) and a bias.
-        self.ranker = ranker or {}
+        # Rankers fitted before features were added weigh the new ones 0.
+        self.ranker = {
+            k: F.pad(v, (0, len(RANK_FEATURES) - len(v))) if k.endswith(".w") else v
+            for k, v in (ranker or {}).items()
+        }
         self._ref_cache: tuple[str, _Reference] | None = None
         self.last_proposals: list[dict] = []
         self.whole_image_features: np.ndarray | None = None  # rank features of the whole image, last call
@@ -314,11 +410,12 @@ class LiteDetector:
 
     # ------------------------------------------------------------------ scoring
     def rank_features(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor, boxes: np.ndarray,
-                      objectness: np.ndarray, like: np.ndarray | None,
-                      ref: _Reference | None) -> np.ndarray:  # fmt: skip
+                      objectness: np.ndarray, like: np.ndarray | None, ref: _Reference | None,
+                      tgt: torch.Tensor | None = None) -> np.ndarray:  # fmt: skip
         """``(N, len(RANK_FEATURES))`` ranking inputs of boxes in working px.
 
         ``like``: the prompt's colour likelihood over ``work`` (:func:`_colour_map`), or None.
+        ``tgt``: the target head's output ``(6, h, w)`` (:meth:`target_map`), or None.
         """
         Hc, Wc = inp.shape[-2:]
         fg = torch.sigmoid(out[5])
@@ -326,6 +423,11 @@ class LiteDetector:
         desc = inp[0, :64]
         app = self.appearance(inp)[0] if self.appearance is not None and ref is not None else None
         feats = np.zeros((len(boxes), len(RANK_FEATURES)))
+        if tgt is not None:
+            t_heat = torch.sigmoid(tgt[0]).numpy()
+            t_fg = cv2.resize(torch.sigmoid(tgt[5]).numpy(), (work.shape[1], work.shape[0]),
+                              interpolation=cv2.INTER_LINEAR)  # fmt: skip
+            t_total = float(t_fg.sum())
         for n, b in enumerate(boxes):
             H, W = work.shape[:2]
             x0, y0 = int(np.clip(np.floor(b[0]), 0, W - 1)), int(np.clip(np.floor(b[1]), 0, H - 1))
@@ -341,6 +443,18 @@ class LiteDetector:
             feats[n, 8] = inside / max(around, 1e-6)
             if like is not None:
                 feats[n, 1] = float((like[y0:y1, x0:x1] * wpx).sum() / wpx.sum())
+            if tgt is not None:
+                # The target heatmap's best peak over the box's middle half (its centre cell at least),
+                # and the soft IoU of the box with the target's foreground.
+                mx, my = (b[2] - b[0]) / 4, (b[3] - b[1]) / 4
+                tc0 = int(np.clip((b[0] + mx) // STRIDE, 0, Wc - 1))
+                tr0 = int(np.clip((b[1] + my) // STRIDE, 0, Hc - 1))
+                tc1 = int(np.clip(np.ceil((b[2] - mx) / STRIDE), tc0 + 1, Wc))
+                tr1 = int(np.clip(np.ceil((b[3] - my) / STRIDE), tr0 + 1, Hc))
+                peak = float(t_heat[tr0:tr1, tc0:tc1].max())
+                feats[n, 9] = float(np.log(peak + 1e-4) - np.log1p(-min(peak, 0.9999)))
+                t_in = float(t_fg[y0:y1, x0:x1].sum())
+                feats[n, 10] = t_in / max(t_total + (x1 - x0) * (y1 - y0) - t_in, 1e-6)
             if ref is None:
                 continue
             c0, r0 = min(x0 // STRIDE, Wc - 1), min(y0 // STRIDE, Hc - 1)
@@ -392,6 +506,17 @@ class LiteDetector:
         inp = head_inputs(self.extractor, _to_tensor(work))
         out = self.head(inp)[0]
         boxes, obj = decode(out, self.config.max_proposals, self.config.min_peak)
+        ref = self.reference_features(reference, reference_box) if reference is not None else None
+        tgt = self.target_map(work, inp, out, ref) if ref is not None else None
+        if tgt is not None and self.config.target_proposals:
+            tb, _ = decode(tgt, self.config.target_proposals, self.config.min_peak)
+            # Their objectness is the proposal head's heat at their centre cell: the rankers weigh
+            # objectness the same whichever head proposed the box.
+            heat = torch.sigmoid(out[0])
+            cc = ((tb[:, 0] + tb[:, 2]) / 2 // STRIDE).clip(0, heat.shape[1] - 1).astype(int)
+            rr = ((tb[:, 1] + tb[:, 3]) / 2 // STRIDE).clip(0, heat.shape[0] - 1).astype(int)
+            boxes = np.concatenate([boxes.reshape(-1, 4), tb])
+            obj = np.concatenate([obj, heat[rr, cc].numpy().astype(np.float64)])
         parsed = parse_prompt(prompt)
         like = _colour_map(work, parsed)
         if like is not None:
@@ -405,7 +530,6 @@ class LiteDetector:
         boxes, obj = boxes[keep], obj[keep]
         if self.config.refine and len(boxes):
             boxes, obj = self._refined(boxes, obj, out)
-        ref = self.reference_features(reference, reference_box) if reference is not None else None
         self.whole_image_features = None
         if ref is None:
             feats = self.rank_features(work, inp, out, boxes, obj, like, ref)
@@ -414,10 +538,22 @@ class LiteDetector:
             whole = np.array([[0.0, 0.0, float(W), float(H)]])
             top = np.array([float(obj.max()) if len(obj) else 0.0])
             rows = self.rank_features(work, inp, out, np.concatenate([boxes.reshape(-1, 4), whole]),
-                                      np.concatenate([obj, top]), like, ref)  # fmt: skip
+                                      np.concatenate([obj, top]), like, ref, tgt)  # fmt: skip
             feats, self.whole_image_features = rows[:-1], rows[-1]
         scale = np.array([w / W, h / H, w / W, h / H])
         return boxes * scale, feats, parsed
+
+    def target_map(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor,
+                   ref: _Reference) -> torch.Tensor | None:  # fmt: skip
+        """The target head's output ``(6, h, w)`` on a working image, or None without a target head
+        (or an appearance head, whose embedding of the reference it reads)."""
+        emb = ref.embedding
+        if self.target is None or self.appearance is None or emb is None:
+            return None
+        best = best_descriptor_map(inp[0, :64], ref.cells)
+        colour = torch.from_numpy(colour_backprojection(work, ref.hist))[None]
+        x = target_inputs(inp, out[None], self.appearance(inp), emb[None], best[None], colour[None])
+        return self.target(x)[0]
 
     def _refined(self, boxes: np.ndarray, obj: np.ndarray, out: torch.Tensor):
         """Each box plus, where it differs, the extent of the foreground map around its centre.

@@ -27,12 +27,23 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from dvmcli.detect.lite import RANK_FEATURES, RANKINGS, STRIDE, LiteDetector, ProposalHead, head_inputs
+from dvmcli.detect.lite import (
+    RANK_FEATURES,
+    RANKINGS,
+    STRIDE,
+    LiteDetector,
+    ProposalHead,
+    TargetHead,
+    best_descriptor_map,
+    colour_backprojection,
+    head_inputs,
+    target_inputs,
+)
 from dvmcli.eval.metrics import box_iou
 
 __all__ = [
-    "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_rankers", "head_loss", "train_head",
-    "train_lite_detector",
+    "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_rankers", "head_loss",
+    "target_pairs", "train_head", "train_lite_detector", "train_target_head",
 ]  # fmt: skip
 
 
@@ -276,17 +287,20 @@ def fit_rankers(X: np.ndarray, y: np.ndarray) -> dict[str, torch.Tensor]:
 def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch: int = 16,
                         lr: float = 2e-3, time_budget_s: float | None = None, rank_pairs: int = 1500,
                         seed: int = 0, init: str | None = None, cache: Path | None = None,
-                        app_steps: int = 1500, app_pairs: int = 4000, progress=None) -> dict:  # fmt: skip
-    """The lite detector's three parts on `dvm synth --scenes` folders, into one safetensors file.
+                        app_steps: int = 1500, app_pairs: int = 4000, target_steps: int = 3000,
+                        target_pairs_n: int = 8000, progress=None) -> dict:  # fmt: skip
+    """The lite detector's four parts on `dvm synth --scenes` folders, into one safetensors file.
 
     1. The proposal head: ``steps`` steps (0: the head of ``init``).
     2. The appearance head: ``app_steps`` steps on ``app_pairs`` scene pairs
        (0: the one of ``init``, if any).
-    3. The rankers, always refitted, on ``rank_pairs`` scene pairs.
+    3. The target head: ``target_steps`` steps on ``target_pairs_n`` scene pairs
+       (0: the one of ``init``, if any); it reads the appearance head.
+    4. The rankers, always refitted, on ``rank_pairs`` scene pairs.
 
     ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write.
     ``progress(stage, done, total)`` with stage in "cache", "head", "appearance pairs",
-    "appearance", "rank".
+    "appearance", "target pairs", "target", "rank".
     """
     from safetensors.torch import save_file
 
@@ -301,7 +315,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     if init is None and (steps == 0 or app_steps == 0):
         raise ValueError("steps=0 or app_steps=0 keeps a part of an existing detector: give init")
     t0 = time.perf_counter()
-    head, app = ProposalHead(), None
+    head, app, tgt = ProposalHead(), None, None
     if init is not None:
         state = load_state_dict(resolve_weights(init).path)
         head.load_state_dict({k[5:]: v for k, v in state.items() if k.startswith("head.")})
@@ -309,13 +323,20 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
         if app_state:
             app = AppearanceHead(dim=int(app_state["net.4.weight"].shape[0]))
             app.load_state_dict(app_state)
+        tgt_state = {k[4:]: v for k, v in state.items() if k.startswith("tgt.")}
+        if tgt_state:
+            tgt = TargetHead(width=int(tgt_state["out.weight"].shape[1]))
+            tgt.load_state_dict(tgt_state)
     log: dict = {"steps": 0}
     app_log: dict = {"steps": 0}
+    tgt_log: dict = {"steps": 0}
 
     def tick(stage):
         return progress and (lambda n, t, *_: progress(stage, n, t))
 
-    if steps > 0 or app_steps > 0:
+    if target_steps > 0 and app is None and app_steps == 0:
+        raise ValueError("the target head reads the appearance head: train one (app_steps > 0) or --init one")
+    if steps > 0 or app_steps > 0 or target_steps > 0:
         if cache is not None and Path(cache).is_file():
             data = torch.load(cache, weights_only=False)
         else:
@@ -333,8 +354,21 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                 offset += 2 * sum(1 for x in (Path(f) / "scenes.jsonl").read_text().splitlines() if x.strip())
             app, app_log = train_appearance(items, app_steps, seed=seed, progress=tick("appearance"),
                                             time_budget_s=time_budget_s)  # fmt: skip
+        if target_steps > 0:
+            frozen = LiteDetector(head=head, appearance=app)  # the heads given: no weights are read
+            items, offset = [], 0
+            per = max(1, target_pairs_n // len(folders))
+            for f in folders:
+                items += target_pairs(frozen, Path(f), data["inputs"], offset, limit=per,
+                                      progress=tick("target pairs"))  # fmt: skip
+                offset += 2 * sum(1 for x in (Path(f) / "scenes.jsonl").read_text().splitlines() if x.strip())
+            if not items:
+                raise ValueError("no scene pair shows its target: nothing to train the target head on")
+            tgt, tgt_log = train_target_head(frozen, items, data["inputs"], target_steps, batch, lr,
+                                             seed, progress=tick("target"),
+                                             time_budget_s=time_budget_s)  # fmt: skip
         del data
-    det = LiteDetector(head=head, appearance=app)
+    det = LiteDetector(head=head, appearance=app, target=tgt)
     Xs, ys = [], []
     per = max(1, rank_pairs // len(folders))
     for f in folders:
@@ -346,12 +380,16 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     state = {"head." + k: v.detach().contiguous() for k, v in head.state_dict().items()}
     if app is not None:
         state.update({"app." + k: v.detach().contiguous() for k, v in app.state_dict().items()})
+    if tgt is not None:
+        state.update({"tgt." + k: v.detach().contiguous() for k, v in tgt.state_dict().items()})
     state.update({"rank." + k: v for k, v in rankers.items()})
     summary = {
         "model": "lite-detector", "folders": [str(f) for f in folders], "init": init,
         "head_steps": log.get("steps", 0), "head_best_step": log.get("best_step"),
         "head_val": (log.get("val") or [None])[-1], "appearance_steps": app_log.get("steps", 0),
         "appearance_val_top1": (app_log.get("val") or [{}])[-1].get("top1"),
+        "target_steps": tgt_log.get("steps", 0), "target_best_step": tgt_log.get("best_step"),
+        "target_val_peak_hit": max((v["peak_hit"] for v in tgt_log.get("val", [])), default=None),
         "rank_proposals": int(len(y)), "rank_positives": int(y.sum()),
         "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
@@ -510,3 +548,136 @@ def train_appearance(items: list[dict], steps: int, batch: int = 32, lr: float =
     app.eval()
     log["steps"], log["wall_s"] = done, time.perf_counter() - t0
     return app, log
+
+
+@torch.inference_mode()
+def target_pairs(det: LiteDetector, folder: Path, inputs: torch.Tensor, cache_offset: int, size: int = 320,
+                 limit: int | None = None, progress=None) -> list[dict]:  # fmt: skip
+    """Training items of the target head from one folder's scene pairs.
+
+    ``det``: a detector with its proposal and appearance heads (they stay frozen);
+    ``inputs``: the cached head inputs whose full view of scene ``i`` is
+    ``cache_offset + 2 * i`` (:func:`cache_scene_inputs`). Each item holds that index,
+    the reference's pooled embedding ``(D,)``, its best-descriptor and colour maps
+    ``(1, h, w)`` over the scene, and CenterNet targets of the target object alone.
+    """
+    folder = Path(folder)
+    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = rows[:limit] if limit else rows
+    g = size // STRIDE
+    scenes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    items = []
+    for n, r in enumerate(rows, 1):
+        sid, k = r["id"].rsplit("-t", 1)
+        if sid not in scenes:
+            img = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
+            lab = np.asarray(Image.open(folder / r["query"].replace(".png", "_labels.png")))
+            scenes = {sid: (cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR),
+                            cv2.resize(lab, (size, size), interpolation=cv2.INTER_NEAREST))}  # fmt: skip
+        work, lab = scenes[sid]
+        t = centernet_targets((lab == int(k) + 1).astype(np.uint8), g, g)
+        if len(t["centres"]) != 1:
+            continue  # the target is hidden, or too small to label
+        ref_img = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        ref = det.reference_features(ref_img, r.get("ref_bbox"))
+        if ref.embedding is None:
+            raise ValueError("the target head needs a detector with an appearance head")
+        idx = cache_offset + 2 * int(sid.rsplit("-", 1)[1])
+        best = best_descriptor_map(inputs[idx, :64].float(), ref.cells)
+        colour = torch.from_numpy(colour_backprojection(work, ref.hist))[None]
+        items.append({"index": idx, "emb": ref.embedding.clone(), "best": best.half(),
+                      "colour": colour.half(), "targets": t})  # fmt: skip
+        if progress:
+            progress(n, len(rows))
+    return items
+
+
+def train_target_head(det: LiteDetector, items: list[dict], inputs: torch.Tensor, steps: int, batch: int = 16,
+                      lr: float = 2e-3, seed: int = 0, val_share: float = 0.05, progress=None,
+                      time_budget_s: float | None = None, init: TargetHead | None = None):  # fmt: skip
+    """Fit a TargetHead with :func:`head_loss` on :func:`target_pairs` items.
+
+    The proposal and appearance heads of ``det`` stay frozen. Returns the head and a log
+    whose ``val`` holds held-out losses and ``peak_hit``: the share of held-out pairs whose
+    highest target-heatmap cell lies on the target (its foreground share >= 0.25). The
+    evaluation with the best ``peak_hit`` is kept.
+    """
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    head = init or TargetHead()
+    # Split by scene, so no held-out scene was seen with another target.
+    scenes = sorted({it["index"] for it in items})
+    held = set(rng.choice(scenes, max(1, int(len(scenes) * val_share)), replace=False).tolist())
+    val = [i for i, it in enumerate(items) if it["index"] in held]
+    tr = [i for i, it in enumerate(items) if it["index"] not in held]
+    frozen: dict[int, torch.Tensor] = {}
+
+    def batch_inputs(idx: list[int]) -> torch.Tensor:
+        scene = [items[i]["index"] for i in idx]
+        with torch.no_grad():
+            missing = [s for s in dict.fromkeys(scene) if s not in frozen]
+            if missing:
+                x = inputs[missing].float()
+                for s, o in zip(missing, det.head(x), strict=True):
+                    frozen[s] = o.half()
+            inp = inputs[scene].float()
+            out = torch.stack([frozen[s] for s in scene]).float()
+            emb = torch.stack([items[i]["emb"] for i in idx])
+            best = torch.stack([items[i]["best"] for i in idx]).float()
+            colour = torch.stack([items[i]["colour"] for i in idx]).float()
+            return target_inputs(inp, out, det.appearance(inp), emb, best, colour)
+
+    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    log: dict = {"train": [], "val": []}
+    t0 = time.perf_counter()
+
+    def evaluate() -> dict:
+        head.eval()
+        tot, hits = {}, []
+        with torch.no_grad():
+            for a in range(0, len(val), 64):
+                idx = val[a : a + 64]
+                out = head(batch_inputs(idx))
+                tg = [items[i]["targets"] for i in idx]
+                _, parts = head_loss(out, tg)
+                for key, v in parts.items():
+                    tot[key] = tot.get(key, 0.0) + v * len(idx)
+                for o, t in zip(out, tg, strict=True):
+                    cell = int(o[0].flatten().argmax())
+                    hits.append(float(t["fg"].flatten()[cell] >= 0.25))
+        head.train()
+        rec = {key: v / len(val) for key, v in tot.items() if key != "B"}
+        rec["peak_hit"] = float(np.mean(hits))
+        return rec
+
+    head.train()
+    best, done = None, 0
+    for step in range(steps):
+        idx = rng.choice(tr, min(batch, len(tr)), replace=False).tolist()
+        loss, parts = head_loss(head(batch_inputs(idx)), [items[i]["targets"] for i in idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        done = step + 1
+        if step % 50 == 0:
+            log["train"].append({"step": step, "loss": float(loss.detach()), **parts})
+        last = step + 1 == steps or bool(time_budget_s and time.perf_counter() - t0 > time_budget_s)
+        if (step + 1) % 500 == 0 or last:
+            rec = {"step": step + 1, "wall_s": time.perf_counter() - t0, **evaluate()}
+            log["val"].append(rec)
+            if best is None or rec["peak_hit"] > best[0]:
+                state = {k: v.detach().clone() for k, v in head.state_dict().items()}
+                best = (rec["peak_hit"], step + 1, state)
+        if progress:
+            progress(step + 1, steps, float(loss.detach()))
+        if last:
+            break
+    if best is not None:
+        head.load_state_dict(best[2])
+        log["best_step"] = best[1]
+    head.eval()
+    log["steps"], log["wall_s"] = done, time.perf_counter() - t0
+    log["pairs"] = {"train": len(tr), "val": len(val)}
+    return head, log
