@@ -4,6 +4,9 @@
 
 Each pair shows one test-split object (never used for training) from two
 orbit views 20-40 degrees apart, on a procedural background, at 320x240.
+The mug carries a printed photo (matplotlib's sample portrait of Grace
+Hopper, on the data engine's box UVs): the textured case, where feature
+matching can work; the other three keep their own plain or nearly plain looks.
 Writes per pair: ref.png, query.png, K.json (shared by both views), gt.json
 (R_delta = R_q R_r^T, the query box and translation), and the pairs/gt files
 in the CONTRACT format.
@@ -19,12 +22,22 @@ import numpy as np
 from PIL import Image
 
 from dvmcli.synth.assets import named_meshes
-from dvmcli.synth.dataset import composite, make_backgrounds, mask_box, random_rotation, rot_x, rot_y
+from dvmcli.synth.dataset import (
+    composite,
+    make_backgrounds,
+    mask_box,
+    photo_sources,
+    random_rotation,
+    rot_x,
+    rot_y,
+)
 from dvmcli.synth.render import Light, Renderer
 
 HERE = Path(__file__).resolve().parent
 W, H = 320, 240
-OBJECTS = [("duck", 25.0), ("domino", 35.0), ("soccerball", 30.0)]  # name, azimuth change (deg)
+# name, azimuth change (deg), printed photo (None: the mesh's own look)
+OBJECTS = [("duck", 25.0, None), ("domino", 35.0, None), ("soccerball", 30.0, None),
+           ("mug", 30.0, "grace_hopper.jpg")]  # fmt: skip
 
 
 def main() -> None:
@@ -33,7 +46,8 @@ def main() -> None:
     cache = Path(tempfile.mkdtemp(prefix="dvm-assets-"))
     r = Renderer()
     pairs, gts = [], []
-    for name, daz in OBJECTS:
+    photos = {p.name: p for p in photo_sources()}
+    for name, daz, photo in OBJECTS:
         asset = named_meshes([name], cache)[0]
         R0 = random_rotation(rng)
         el = np.deg2rad(rng.uniform(-20, 20))
@@ -44,7 +58,10 @@ def main() -> None:
         views = []
         for a in (az, az + np.deg2rad(daz)):
             R = rot_x(el) @ rot_y(a) @ R0
-            look = {"texture": asset.texture} if asset.texture else {"rgba": (0.9, 0.3, 0.2, 1)}
+            if photo is not None:
+                look = {"texture": photos[photo], "rgba": (1, 1, 1, 1)}
+            else:
+                look = {"texture": asset.texture} if asset.texture else {"rgba": (0.9, 0.3, 0.2, 1)}
             rgb, labels = r.render([{"mesh": asset.obj_path, "R": R, "t": t, **look}], K, W, H, light)
             views.append((R, composite(rgb, labels, bg), mask_box(labels == 0)))
         d = HERE / name
