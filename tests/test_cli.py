@@ -85,7 +85,8 @@ def test_default_K_is_reported():
 
 def _pairs(tmp_path, extra_lines=()):
     lines = [ln for ln in (EXAMPLES / "pairs.jsonl").read_text().splitlines() if ln.strip()]
-    for name in ("duck", "domino", "soccerball"):
+    for line in lines:
+        name = json.loads(line)["id"]
         shutil.copytree(EXAMPLES / name, tmp_path / name)
     p = tmp_path / "pairs.jsonl"
     p.write_text("\n".join([*lines, *extra_lines]) + "\n")
@@ -100,15 +101,16 @@ def test_batch_with_a_broken_line_keeps_the_others(tmp_path):
     r = run("batch", "--pairs", p, "-o", out, "--overlays", tmp_path / "ov")
     assert r.exit_code == 1, r.stderr
     res = load_results(out)
-    assert [x["id"] for x in res] == ["duck", "domino", "soccerball", "line-4", "missing"]
+    good = ["duck", "domino", "soccerball", "mug"]
+    assert [x["id"] for x in res] == [*good, "line-5", "missing"]
     for x in res:
         validate_result(x)
-    assert res[3]["error"].startswith("pairs.jsonl:4") and "not found" in res[4]["error"]
-    assert sorted(f.name for f in (tmp_path / "ov").iterdir()) == ["domino.png", "duck.png", "soccerball.png"]
+    assert res[4]["error"].startswith("pairs.jsonl:5") and "not found" in res[5]["error"]
+    assert sorted(f.name for f in (tmp_path / "ov").iterdir()) == sorted(f"{g}.png" for g in good)
     # Resume: nothing is redone, nothing is duplicated.
     r2 = run("batch", "--pairs", p, "-o", out, "--resume")
-    assert r2.exit_code == 0 and "5 skipped" in r2.stderr
-    assert len(load_results(out)) == 5
+    assert r2.exit_code == 0 and "6 skipped" in r2.stderr
+    assert len(load_results(out)) == 6
 
 
 def test_batch_folder_mode_and_duplicate_ids(tmp_path):
@@ -137,7 +139,8 @@ def test_viz_from_json_and_jsonl(tmp_path):
     p = _pairs(tmp_path)
     run("batch", "--pairs", p, "-o", tmp_path / "b.jsonl")
     r = run("viz", tmp_path / "b.jsonl", "-o", tmp_path / "vd")
-    assert r.exit_code == 0 and len(list((tmp_path / "vd").glob("*.png"))) == 3
+    n = len(p.read_text().splitlines())
+    assert r.exit_code == 0 and len(list((tmp_path / "vd").glob("*.png"))) == n
     one_line_error(run("viz", tmp_path / "b.jsonl", "-o", tmp_path / "x.png"), contains="give a folder")
 
 
@@ -229,3 +232,6 @@ def test_bench_runs():
     r = run("bench", "--config", "lite", "--runs", "1", "--json")
     assert r.exit_code == 0 and "lite" in json.loads(r.stdout)["what"]
     one_line_error(run("bench", "--config", "nope"), contains="valid names")
+    r = run("bench", "--runs", "1", "--json", "--example", "mug", "--features", "xfeat")
+    assert r.exit_code == 0 and "the mug example" in json.loads(r.stdout)["what"], r.stderr
+    one_line_error(run("bench", "--example", "nope"), contains="bundled examples: domino, duck, mug")

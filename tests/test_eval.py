@@ -123,6 +123,9 @@ def test_load_gt_validates(tmp_path):
         load_gt(tmp_path / "g.jsonl")
 
 
+N_EXAMPLES = sum(1 for x in (EXAMPLES / "pairs.jsonl").read_text().splitlines() if x.strip())
+
+
 def _eval_examples(*extra):
     base = ["eval", "--pairs", str(EXAMPLES / "pairs.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl")]
     return CliRunner().invoke(cli, base + [str(x) for x in extra])
@@ -134,7 +137,9 @@ def test_eval_cli_on_examples(tmp_path):
     )
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert rep["method"]["n"] == 3 and rep["identity_baseline"]["mean_deg"] == pytest.approx(30, abs=0.1)
+    # duck 25, domino 35, soccerball 30, mug 30 deg apart (examples/make_examples.py)
+    assert rep["method"]["n"] == N_EXAMPLES == 4
+    assert rep["identity_baseline"]["mean_deg"] == pytest.approx(30, abs=0.1)
     assert (tmp_path / "h.png").stat().st_size > 1000
     # Scoring saved results gives the same numbers without rerunning.
     r2 = _eval_examples("--results", tmp_path / "res.jsonl", "-o", tmp_path / "r2.json")
@@ -155,9 +160,9 @@ def test_eval_cli_compares_like_for_like_when_pairs_are_missing(tmp_path):
                                  "-o", str(tmp_path / "r.json")])  # fmt: skip
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert rep["failures"] == 2 and rep["method"]["n"] == 1
-    assert rep["identity_baseline"]["n"] == 3 and rep["identity_on_scored"]["n"] == 1
-    assert "identity, same pairs" in r.output and "2 failed" in r.output
+    assert rep["failures"] == N_EXAMPLES - 1 and rep["method"]["n"] == 1
+    assert rep["identity_baseline"]["n"] == N_EXAMPLES and rep["identity_on_scored"]["n"] == 1
+    assert "identity, same pairs" in r.output and f"{N_EXAMPLES - 1} failed" in r.output
 
 
 def test_eval_bop_cli(tmp_path):

@@ -783,6 +783,12 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
                    "detect: the detector on a 640x480 query.")  # fmt: skip
 @click.option("--pairs", "n_pairs", type=click.IntRange(1), default=240, show_default=True,
               help="--engine ray: pairs to run (the bundled examples, cycled).")  # fmt: skip
+@click.option(
+    "--example",
+    default="duck",
+    show_default=True,
+    help="--engine pair or detect: the bundled example to time (an id of examples/pairs.jsonl).",
+)
 @estimation_options
 def bench(
     runs,
@@ -791,6 +797,7 @@ def bench(
     as_json,
     engine,
     n_pairs,
+    example,
     weights,
     detector,
     rotation,
@@ -798,7 +805,7 @@ def bench(
     device,
     no_timings,
 ) -> None:
-    """Time one pair: the rotation backend alone and the whole estimate (bundled duck example).
+    """Time one pair: the rotation backend alone and the whole estimate (a bundled example, --example).
 
     With --engine ray: pairs/s of the local engine and of 1 and 2 Ray actors, start-up included.
     """
@@ -825,10 +832,20 @@ def bench(
         return
     if threads:
         torch.set_num_threads(threads)
-    example = Path(__file__).resolve().parents[2] / "examples" / "duck"
-    if not example.is_dir():
-        raise InputError(f"bundled example not found: {example}")
-    ref, query = load_image(example / "ref.png"), load_image(example / "query.png")
+    from dvmcli.io.intrinsics import parse_K
+
+    examples = Path(__file__).resolve().parents[2] / "examples"
+    listed = {}
+    if (examples / "pairs.jsonl").is_file():
+        rows = (json.loads(x) for x in (examples / "pairs.jsonl").read_text().splitlines() if x.strip())
+        listed = {r["id"]: r for r in rows}
+    if example not in listed:
+        names = ", ".join(sorted(listed)) or f"none (no {examples / 'pairs.jsonl'})"
+        raise InputError(f"unknown example {example!r}; bundled examples: {names}")
+    row = listed[example]
+    ref, query = load_image(examples / row["ref"]), load_image(examples / row["query"])
+    K = parse_K(row["K"], base_dir=examples)
+    q_box, r_box = tuple(row["bbox"]), tuple(row["ref_bbox"])
     if engine == "detect":
         import cv2
 
@@ -840,9 +857,9 @@ def bench(
         def step():
             if hasattr(det, "clear_cache"):
                 det.clear_cache()  # time the reference's features too, as a single estimate pays them
-            det(big, prompt="yellow duck", reference=ref, reference_box=(114, 44, 237, 172))
+            det(big, prompt=row.get("prompt"), reference=ref, reference_box=r_box)
 
-        label = f"{name} detector, 640x480 query (the duck example upscaled), reference box given"
+        label = f"{name} detector, 640x480 query (the {example} example upscaled), reference box given"
         full = None
     elif model_config is not None:
         from dvmcli.rotation.network import CONFIGS, DVMNet, normalise_images
@@ -851,7 +868,7 @@ def bench(
             raise InputError(f"unknown config {model_config!r}; valid names: {', '.join(sorted(CONFIGS))}")
         net = DVMNet(CONFIGS[model_config]).eval().to(device)
         S = net.cfg.img_size
-        crops = np.stack([crop_square(im, (0, 0, 320, 240), S)[0] for im in (ref, query)])
+        crops = np.stack([crop_square(im, (0, 0, im.shape[1], im.shape[0]), S)[0] for im in (ref, query)])
         x = normalise_images(torch.from_numpy(crops)).to(device)
 
         def step():
@@ -863,9 +880,8 @@ def bench(
     else:
         est = _estimator(weights, detector, rotation, device, features=features)
         S = est.rotation.input_size
-        rc, rp = crop_square(ref, (114, 44, 237, 172), S)
-        qc, qp = crop_square(query, (116, 49, 247, 171), S)
-        K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+        rc, rp = crop_square(ref, r_box, S)
+        qc, qp = crop_square(query, q_box, S)
 
         forget = getattr(est.rotation, "clear_cache", lambda: None)  # time each pair from nothing
 
@@ -875,9 +891,9 @@ def bench(
 
         def full():
             forget()
-            est(ref, query, K=K, bbox=(116, 49, 247, 171), ref_bbox=(114, 44, 237, 172))
+            est(ref, query, K=K, bbox=q_box, ref_bbox=r_box)
 
-        label = f"{est.rotation.name} rotation backend"
+        label = f"{est.rotation.name} rotation backend, the {example} example"
 
     def timed(fn) -> list[float]:
         for _ in range(3):
