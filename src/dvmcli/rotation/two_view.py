@@ -64,16 +64,27 @@ def _ray_error_px(R: np.ndarray, b0: np.ndarray, b1: np.ndarray, f: float) -> np
 
 
 def _fit_rotation(b0, b1, f, thr_px, seed) -> tuple[np.ndarray, np.ndarray]:
-    """Pure rotation by 2-point RANSAC on rays, then Kabsch on the inliers (twice)."""
+    """Pure rotation by 2-point RANSAC on rays, then Kabsch on the inliers (twice).
+
+    The hypotheses are solved and scored in one batch (the first with the most
+    inliers wins, as a loop over them would pick).
+    """
     n = len(b0)
     rng = np.random.default_rng(seed)
     best, best_in = np.eye(3), np.zeros(n, bool)
-    for _ in range(min(200, n * (n - 1) // 2)):
-        i, j = rng.choice(n, 2, replace=False)
-        R = _kabsch_rays(b0[[i, j]], b1[[i, j]])
-        inl = _ray_error_px(R, b0, b1, f) < thr_px
-        if inl.sum() > best_in.sum():
-            best, best_in = R, inl
+    picks = np.array([rng.choice(n, 2, replace=False) for _ in range(min(200, n * (n - 1) // 2))])
+    if len(picks):
+        H = np.einsum("hki,hkj->hij", b1[picks], b0[picks])  # (h, 3, 3) cross-covariances
+        U, _, Vt = np.linalg.svd(H)
+        d = np.sign(np.linalg.det(U @ Vt))
+        U[:, :, 2] *= d[:, None]  # reflection fix: U diag(1, 1, d) Vt
+        Rs = U @ Vt
+        cos = np.clip(np.einsum("hij,nj,ni->hn", Rs, b0, b1), -1.0, 1.0)
+        counts = (np.arccos(cos) * f < thr_px).sum(1)
+        k = int(np.argmax(counts))
+        if counts[k] > 0:
+            best = Rs[k]
+            best_in = _ray_error_px(best, b0, b1, f) < thr_px
     for _ in range(2):
         if best_in.sum() < 2:
             break
