@@ -36,6 +36,7 @@ from dvmcli.eval.metrics import box_iou
 from dvmcli.synth.dataset import SynthConfig, synthesise
 from dvmcli.train.detector import (
     centernet_targets,
+    fit_listwise,
     fit_logistic,
     fit_rankers,
     head_loss,
@@ -210,6 +211,34 @@ def test_rankers_fitted_before_new_features_weigh_them_zero():
     feats = np.zeros((1, len(RANK_FEATURES)))
     feats[0, -2:] = 100.0
     np.testing.assert_allclose(det.rank(feats, "both"), 1 / (1 + np.exp(-0.5)))
+
+
+def test_listwise_rankers_pick_each_images_best_proposal(rng):
+    """Per image, the target is the proposal with the highest 'target' feature, on an image-dependent
+    offset that a pointwise threshold cannot follow; the listwise network ranks it first."""
+    F_ = len(RANK_FEATURES)
+    X, ious, groups = [], [], []
+    for g in range(150):
+        n = 8
+        f = rng.normal(size=(n, F_))
+        f[:, RANK_FEATURES.index("target")] += rng.normal(scale=3.0)  # the image's offset
+        best = int(np.argmax(f[:, RANK_FEATURES.index("target")]))
+        iou = np.full(n, 0.1)
+        iou[best] = 0.8
+        X.append(f), ious.append(iou), groups.append(np.full(n, g))
+    X, ious, groups = np.concatenate(X), np.concatenate(ious), np.concatenate(groups)
+    m = fit_listwise(X, ious, groups, hidden=8, steps=200)
+    assert m["w1"].shape == (8, F_) and m["b1"].shape == (8,) and m["w2"].shape == (8,)
+    rk = fit_rankers(X, (ious >= 0.5).astype(float), groups, ious, hidden=8, ensemble=2)
+    det = LiteDetector(head=ProposalHead(width=16), ranker=rk, pretrained=False)
+    top = [int(np.argmax(det.rank(X[groups == g], "reference"))) == int(np.argmax(ious[groups == g]))
+           for g in range(150)]  # fmt: skip
+    assert np.mean(top) > 0.9
+    p = det.rank(X, "both")
+    assert np.all((p > 0) & (p < 1))
+    for name, used in RANKINGS.items():
+        unused = [i for i, f in enumerate(RANK_FEATURES) if f not in used]
+        assert rk[f"{name}.w1"].shape == (16, F_) and torch.all(rk[f"{name}.w1"][:, unused] == 0)
 
 
 def test_config_and_registry_validate():

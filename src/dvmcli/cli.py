@@ -731,6 +731,8 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
               help="Target-head steps (proposals of the reference's object); 0 keeps --init's.")  # fmt: skip
 @click.option("--target-pairs", type=click.IntRange(1), default=8000, show_default=True,
               help="Scene pairs the target head learns from.")  # fmt: skip
+@click.option("--rank-hidden", type=click.IntRange(0), default=16, show_default=True,
+              help="Hidden units of the listwise rankers; 0: logistic regressions.")  # fmt: skip
 @click.option("--init", default=None, help="Start from these lite-detector weights (path or bundled name).")
 @click.option("--cache", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Cache file of the head's inputs: read if it exists, else written.")  # fmt: skip
@@ -738,7 +740,7 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
 @click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
               help="torch threads; 0: default.")  # fmt: skip
 def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs,
-                   target_steps, target_pairs, init, cache, seed, threads) -> None:  # fmt: skip
+                   target_steps, target_pairs, rank_hidden, init, cache, seed, threads) -> None:  # fmt: skip
     """Train the lite detector (proposal, appearance and target heads, rankers) on `dvm synth --scenes`."""
     import torch
 
@@ -759,7 +761,7 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
         try:
             summary = train_lite_detector(list(scenes), output, steps, batch, lr, time_budget, rank_pairs,
                                           seed, init, cache, app_steps, app_pairs, target_steps,
-                                          target_pairs, tick)  # fmt: skip
+                                          target_pairs, rank_hidden, tick)  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
     _console().print(json.dumps(summary, indent=1))

@@ -363,7 +363,7 @@ class LiteDetector:
         # Ranking: per ranking name, weights over RANK_FEATURES (0 where unused) and a bias.
         # Rankers fitted before features were added weigh the new ones 0.
         self.ranker = {
-            k: F.pad(v, (0, len(RANK_FEATURES) - len(v))) if k.endswith(".w") else v
+            k: F.pad(v, (0, len(RANK_FEATURES) - v.shape[-1])) if k.endswith((".w", ".w1")) else v
             for k, v in (ranker or {}).items()
         }
         self._ref_cache: tuple[str, _Reference] | None = None
@@ -480,14 +480,23 @@ class LiteDetector:
         return feats
 
     def rank(self, feats: np.ndarray, ranking: str | None = None) -> np.ndarray:
-        """Probability that each proposal is the object, ``(N,)``, under a ranking (LiteConfig.ranking)."""
+        """Probability that each proposal is the object, ``(N,)``, under a ranking (LiteConfig.ranking).
+
+        A ranking is a logistic regression (``NAME.w``, ``NAME.b``) or a one-hidden-layer
+        network scored listwise (``NAME.w1``, ``.b1``, ``.w2``, ``.b2``) whose score is
+        calibrated into a probability by ``sigmoid(NAME.a * score + NAME.c)``.
+        """
         ranking = ranking or self.config.ranking
-        w = self.ranker.get(f"{ranking}.w")
-        if w is None:  # untrained: objectness and colour only, by hand
+        r = {k[len(ranking) + 1 :]: v.double().numpy() for k, v in self.ranker.items()
+             if k.startswith(ranking + ".")}  # fmt: skip
+        if "w1" in r:
+            hidden = np.maximum(feats @ r["w1"].T + r["b1"], 0.0)
+            z = float(r["a"]) * (hidden @ r["w2"] + float(r["b2"])) + float(r["c"])
+        elif "w" in r:
+            z = feats @ r["w"] + float(r["b"])
+        else:  # untrained: objectness and colour only, by hand
             z = feats[:, 0] + 4.0 * feats[:, 1]
-        else:
-            z = feats @ w.double().numpy() + float(self.ranker[f"{ranking}.b"])
-        return 1.0 / (1.0 + np.exp(-z))
+        return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
 
     # ------------------------------------------------------------------ the call
     @torch.inference_mode()

@@ -42,8 +42,8 @@ from dvmcli.detect.lite import (
 from dvmcli.eval.metrics import box_iou
 
 __all__ = [
-    "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_rankers", "head_loss",
-    "target_pairs", "train_head", "train_lite_detector", "train_target_head",
+    "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_listwise", "fit_rankers",
+    "head_loss", "target_pairs", "train_head", "train_lite_detector", "train_target_head",
 ]  # fmt: skip
 
 
@@ -235,11 +235,12 @@ def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed:
 
 
 def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None, progress=None):
-    """Ranking inputs and labels (IoU >= 0.5) of every proposal on a folder's scene pairs."""
+    """Ranking inputs, labels (IoU >= 0.5), image index and IoU with the target of every proposal
+    on a folder's scene pairs: ``(N, F)``, ``(N,)``, ``(N,)``, ``(N,)``."""
     folder = Path(folder)
     rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
     rows = rows[:limit] if limit else rows
-    feats, labels, groups = [], [], []
+    feats, labels, groups, ious = [], [], [], []
     for n, r in enumerate(rows):
         q = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
         ref = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
@@ -247,11 +248,13 @@ def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None,
         if not len(boxes):
             continue
         feats.append(f)
-        labels.append(np.array([box_iou(b, r["bbox"]) >= 0.5 for b in boxes], np.float64))
+        iou = np.array([box_iou(b, r["bbox"]) for b in boxes], np.float64)
+        ious.append(iou)
+        labels.append((iou >= 0.5).astype(np.float64))
         groups.append(np.full(len(boxes), n))
         if progress:
             progress(n + 1, len(rows))
-    return np.concatenate(feats), np.concatenate(labels), np.concatenate(groups)
+    return np.concatenate(feats), np.concatenate(labels), np.concatenate(groups), np.concatenate(ious)
 
 
 def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> tuple[np.ndarray, float]:
@@ -271,16 +274,76 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> tuple[np.nda
     return w.detach().numpy(), float(b.detach())
 
 
-def fit_rankers(X: np.ndarray, y: np.ndarray) -> dict[str, torch.Tensor]:
-    """One logistic regression per ranking (zero weight on the features it does not use)."""
+def fit_listwise(X: np.ndarray, ious: np.ndarray, groups: np.ndarray, hidden: int = 16,
+                 steps: int = 300, lr: float = 1e-2, weight_decay: float = 1e-3,
+                 seed: int = 0) -> dict[str, np.ndarray]:  # fmt: skip
+    """A one-hidden-layer scorer trained listwise: per image, the softmax over its proposals
+    against the target distribution IoU * [IoU >= 0.5] (ListNet), images without a hit left out.
+
+    ``X`` ``(N, F)``, ``ious`` ``(N,)``, ``groups`` ``(N,)`` image ids. Returns ``w1 (H, F)``,
+    ``b1 (H,)``, ``w2 (H,)``, ``b2 ()`` with the feature standardisation folded into ``w1``, ``b1``.
+    """
+    torch.manual_seed(seed)
+    _, g = np.unique(groups, return_inverse=True)
+    hit = np.zeros(g.max() + 1, bool)
+    np.logical_or.at(hit, g, ious >= 0.5)
+    keep = hit[g]
+    x = torch.as_tensor(X[keep], dtype=torch.float64)
+    _, gi = np.unique(g[keep], return_inverse=True)
+    gi = torch.as_tensor(gi)
+    n_groups = int(gi.max()) + 1
+    t = torch.as_tensor(np.where(ious[keep] >= 0.5, ious[keep], 0.0))
+    t = t / torch.zeros(n_groups, dtype=torch.float64).index_add_(0, gi, t)[gi]
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    nn = torch.nn
+    net = nn.Sequential(nn.Linear(X.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, 1)).double()
+    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+    xs = (x - mu) / sd
+    for _ in range(steps):
+        z = net(xs)[:, 0]
+        zmax = torch.full((n_groups,), -torch.inf, dtype=z.dtype).scatter_reduce(0, gi, z.detach(), "amax")
+        e = torch.exp(z - zmax[gi])
+        log_norm = torch.log(torch.zeros(n_groups, dtype=z.dtype).index_add_(0, gi, e)) + zmax
+        loss = -(t * (z - log_norm[gi])).sum() / n_groups
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    w1, b1 = net[0].weight.detach(), net[0].bias.detach()
+    return {"w1": (w1 / sd).numpy(), "b1": (b1 - (w1 / sd) @ mu).numpy(),
+            "w2": net[2].weight.detach()[0].numpy(), "b2": net[2].bias.detach()[0].numpy()}  # fmt: skip
+
+
+def fit_rankers(X: np.ndarray, y: np.ndarray, groups: np.ndarray | None = None,
+                ious: np.ndarray | None = None, hidden: int = 16, seed: int = 0,
+                ensemble: int = 4) -> dict[str, torch.Tensor]:  # fmt: skip
+    """One ranker per ranking, on the features it uses (the others weigh zero).
+
+    With ``groups`` and ``ious`` (and ``hidden > 0``): the mean of ``ensemble``
+    :func:`fit_listwise` scorers of different seeds (one network: their hidden units side by
+    side, output weights divided by their number), calibrated into a probability by a
+    logistic regression on its score; else logistic regressions on the labels ``y``.
+    """
     out = {}
     for name, used in RANKINGS.items():
         cols = [RANK_FEATURES.index(f) for f in used]
-        w_sub, b = fit_logistic(X[:, cols], y)
-        w = np.zeros(len(RANK_FEATURES))
-        w[cols] = w_sub
-        out[f"{name}.w"] = torch.tensor(w, dtype=torch.float32)
-        out[f"{name}.b"] = torch.tensor(b, dtype=torch.float32)
+        if groups is None or ious is None or hidden <= 0:
+            w_sub, b = fit_logistic(X[:, cols], y)
+            w = np.zeros(len(RANK_FEATURES))
+            w[cols] = w_sub
+            out[f"{name}.w"] = torch.tensor(w, dtype=torch.float32)
+            out[f"{name}.b"] = torch.tensor(b, dtype=torch.float32)
+            continue
+        nets = [fit_listwise(X[:, cols], ious, groups, hidden=hidden, seed=seed + k) for k in range(ensemble)]
+        m = {"w1": np.concatenate([n["w1"] for n in nets]), "b1": np.concatenate([n["b1"] for n in nets]),
+             "w2": np.concatenate([n["w2"] for n in nets]) / ensemble,
+             "b2": np.mean([n["b2"] for n in nets])}  # fmt: skip
+        w1 = np.zeros((hidden * ensemble, len(RANK_FEATURES)))
+        w1[:, cols] = m["w1"]
+        score = np.maximum(X[:, cols] @ m["w1"].T + m["b1"], 0) @ m["w2"] + m["b2"]
+        a, c = fit_logistic(score[:, None], y)
+        parts = {"w1": w1, "b1": m["b1"], "w2": m["w2"], "b2": m["b2"], "a": a[0], "c": c}
+        for k, v in parts.items():
+            out[f"{name}.{k}"] = torch.tensor(np.asarray(v), dtype=torch.float32)
     return out
 
 
@@ -288,7 +351,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                         lr: float = 2e-3, time_budget_s: float | None = None, rank_pairs: int = 1500,
                         seed: int = 0, init: str | None = None, cache: Path | None = None,
                         app_steps: int = 1500, app_pairs: int = 4000, target_steps: int = 3000,
-                        target_pairs_n: int = 8000, progress=None) -> dict:  # fmt: skip
+                        target_pairs_n: int = 8000, rank_hidden: int = 16,
+                        progress=None) -> dict:  # fmt: skip
     """The lite detector's four parts on `dvm synth --scenes` folders, into one safetensors file.
 
     1. The proposal head: ``steps`` steps (0: the head of ``init``).
@@ -296,7 +360,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
        (0: the one of ``init``, if any).
     3. The target head: ``target_steps`` steps on ``target_pairs_n`` scene pairs
        (0: the one of ``init``, if any); it reads the appearance head.
-    4. The rankers, always refitted, on ``rank_pairs`` scene pairs.
+    4. The rankers, always refitted, on ``rank_pairs`` scene pairs: listwise networks with
+       ``rank_hidden`` hidden units (0: logistic regressions).
 
     ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write.
     ``progress(stage, done, total)`` with stage in "cache", "head", "appearance pairs",
@@ -369,14 +434,16 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                                              time_budget_s=time_budget_s)  # fmt: skip
         del data
     det = LiteDetector(head=head, appearance=app, target=tgt)
-    Xs, ys = [], []
+    Xs, ys, gs, ious = [], [], [], []
     per = max(1, rank_pairs // len(folders))
-    for f in folders:
-        X, y, _ = collect_rank_data(det, Path(f), per, tick("rank"))
+    for k, f in enumerate(folders):
+        X, y, g, iou = collect_rank_data(det, Path(f), per, tick("rank"))
         Xs.append(X)
         ys.append(y)
+        gs.append(g + k * 10**7)  # image ids unique across folders
+        ious.append(iou)
     X, y = np.concatenate(Xs), np.concatenate(ys)
-    rankers = fit_rankers(X, y)
+    rankers = fit_rankers(X, y, np.concatenate(gs), np.concatenate(ious), hidden=rank_hidden, seed=seed)
     state = {"head." + k: v.detach().contiguous() for k, v in head.state_dict().items()}
     if app is not None:
         state.update({"app." + k: v.detach().contiguous() for k, v in app.state_dict().items()})
