@@ -389,7 +389,8 @@ def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
     r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(out), *args])
     assert r.exit_code == 0, r.output
     det = LiteDetector(weights=str(out))
-    assert det.weights_name == "det.safetensors" and len(det.sha256) == 64 and "both.w" in det.ranker
+    assert det.weights_name == "det.safetensors" and len(det.sha256) == 64
+    assert "both.w1" in det.ranker or "both.w" in det.ranker  # listwise unless no proposal hit
     assert det.appearance is not None and det.similarity_index == RANK_FEATURES.index("appearance")
     assert det.target is not None
     p = _pairs(scenes)[0]

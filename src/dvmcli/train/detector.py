@@ -288,6 +288,8 @@ def fit_listwise(X: np.ndarray, ious: np.ndarray, groups: np.ndarray, hidden: in
     hit = np.zeros(g.max() + 1, bool)
     np.logical_or.at(hit, g, ious >= 0.5)
     keep = hit[g]
+    if not keep.any():
+        raise ValueError("no image has a proposal with IoU >= 0.5: nothing to rank listwise")
     x = torch.as_tensor(X[keep], dtype=torch.float64)
     _, gi = np.unique(g[keep], return_inverse=True)
     gi = torch.as_tensor(gi)
@@ -326,7 +328,8 @@ def fit_rankers(X: np.ndarray, y: np.ndarray, groups: np.ndarray | None = None,
     out = {}
     for name, used in RANKINGS.items():
         cols = [RANK_FEATURES.index(f) for f in used]
-        if groups is None or ious is None or hidden <= 0:
+        # Listwise needs an image whose proposals hold the target (a tiny fit may have none).
+        if groups is None or ious is None or hidden <= 0 or not (ious >= 0.5).any():
             w_sub, b = fit_logistic(X[:, cols], y)
             w = np.zeros(len(RANK_FEATURES))
             w[cols] = w_sub
