@@ -324,6 +324,21 @@ def test_detector_warns_about_words_it_cannot_ground(lite):
     assert any("no reference" in w for w in d.warnings)
 
 
+def test_a_whole_reference_keeps_the_whole_query_unless_a_box_is_sure():
+    """With no reference box (an object-centred photo), a box is used only if it is both more like the
+    reference than the whole query and scored at least LiteConfig.whole_image_min_score."""
+    ref = np.asarray(Image.open(EXAMPLES / "duck" / "ref.png").convert("RGB"))
+    q = np.asarray(Image.open(EXAMPLES / "duck" / "query.png").convert("RGB"))
+    never = LiteDetector(whole_image_margin=-1.0, whole_image_min_score=1.01)
+    d = never(q, reference=ref)
+    assert d.source == "full-image" and any(
+        "score" in w and "the whole query was used" in w for w in d.warnings
+    )
+    always = LiteDetector(whole_image_margin=-1.0, whole_image_min_score=0.0)
+    d = always(q, reference=ref)
+    assert d.source == "detector" and d.xyxy == tuple(d.proposals[0]["xyxy"])
+
+
 def test_a_degenerate_image_falls_back_to_the_whole_image(lite):
     d = lite(np.full((64, 80, 3), 128, np.uint8), reference=np.full((64, 64, 3), 128, np.uint8))
     if d.source == "full-image":

@@ -87,6 +87,9 @@ class LiteConfig:
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is
     # used too unless a proposal's appearance cosine beats the whole query's by this much (None: never).
     whole_image_margin: float | None = 0.1
+    # ... and unless the ranking gives that proposal at least this probability: on object-centred
+    # photos an unsure box is more often a part or the background than the object.
+    whole_image_min_score: float = 0.5
     ranking: str = "both"  # "both", "prompt" (objectness + colour) or "reference" (its features only)
     min_score: float = 0.05  # below this ranking probability: no detection, the whole image is used
     keep: int = 10  # proposals reported in the result (best first)
@@ -639,11 +642,15 @@ class LiteDetector:
         whole, margin = self.whole_image_features, self.config.whole_image_margin
         if margin is not None and whole is not None and reference_box is None:
             k = self.similarity_index
-            if feats[best, k] < whole[k] + margin:
-                warnings.append(
-                    f"the reference is used whole and no proposal resembles it clearly better than the whole "
-                    f"query ({feats[best, k]:.2f} vs {whole[k]:.2f} + {margin}): the whole query was used"
+            unsure = p[best] < self.config.whole_image_min_score
+            if feats[best, k] < whole[k] + margin or unsure:
+                why = (
+                    f"the best proposal's score {p[best]:.2f} < {self.config.whole_image_min_score}"
+                    if unsure
+                    else f"no proposal resembles it clearly better than the whole query "
+                    f"({feats[best, k]:.2f} vs {whole[k]:.2f} + {margin})"
                 )
+                warnings.append(f"the reference is used whole and {why}: the whole query was used")
                 full = (0.0, 0.0, float(w), float(h))
                 sim = float(whole[k])
                 return Detection(full, float(p[best]), sim, "full-image", tuple(props), tuple(warnings))
