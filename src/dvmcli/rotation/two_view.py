@@ -26,6 +26,7 @@ __all__ = ["ROTATION_MODEL_SHARE", "SOLVERS", "TwoViewRotation", "rays", "solve_
 SOLVERS = ("poselib", "opencv")
 MIN_MATCHES = 8  # the 5-point solver needs 5; RANSAC needs a margin to tell inliers
 ROTATION_MODEL_SHARE = 0.8  # pure rotation wins if it keeps this share of the essential matrix's inliers
+MIN_RANSAC_ITERATIONS = 300  # poselib's LO-RANSAC floor (its default is 1,000)
 
 
 @dataclass(frozen=True)
@@ -100,9 +101,12 @@ def _essential_poselib(p0, p1, K0, K1, thr_px, seed):
         return {"model": "PINHOLE", "width": 0, "height": 0,
                 "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}  # fmt: skip
 
-    pose, info = poselib.estimate_relative_pose(
-        p0, p1, cam(K0), cam(K1), {"max_epipolar_error": float(thr_px), "seed": int(seed)}, {}
-    )
+    # poselib's default floor of 1,000 iterations is most of its time (18 ms on 350 matches, 6.9 at
+    # 300); its adaptive stopping (success probability 0.9999, 3x the trials) decides above the floor.
+    # On the validation sets 100 and 300 scored alike (temple 35.3 deg against 34.8 at 1,000, fox
+    # 18.7 either way); 300 keeps a margin for harder pairs.
+    opts = {"max_epipolar_error": float(thr_px), "seed": int(seed), "min_iterations": MIN_RANSAC_ITERATIONS}
+    pose, info = poselib.estimate_relative_pose(p0, p1, cam(K0), cam(K1), opts, {})
     inl = np.asarray(info.get("inliers", []), dtype=bool)
     if inl.shape != (len(p0),) or not inl.any():
         return None
