@@ -186,7 +186,6 @@ def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed:
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
     log = {"train": [], "val": []}
-    t0 = time.perf_counter()
 
     def evaluate():
         head.eval()
@@ -201,12 +200,29 @@ def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed:
         head.train()
         return {key: v / k for key, v in tot.items() if key != "B"}
 
-    head.train()
-    done = 0
-    best = None
-    for step in range(steps):
+    def draw():
         idx = rng.choice(tr_idx, batch, replace=False)
-        loss, parts = head_loss(head(X[idx].float()), [T[j] for j in idx])
+        return X[idx].float(), [T[j] for j in idx]
+
+    # The held-out loss rises once the head overfits: keep its best evaluation.
+    def held_out_loss(rec):
+        return rec["focal"] + rec["offset"] + 0.5 * rec["size"] + rec["fg"]
+
+    _fit_head(head, opt, sched, steps, draw, evaluate, held_out_loss, log, progress, time_budget_s)
+    return head, log
+
+
+def _fit_head(head, opt, sched, steps: int, draw, evaluate, score, log: dict, progress=None,
+              time_budget_s: float | None = None) -> dict:  # fmt: skip
+    """The loop the proposal and target heads share: :func:`head_loss` on ``draw()`` batches
+    (``(inputs, targets)``), an ``evaluate()`` record every 500 steps and at the end, and the
+    weights of the record with the lowest ``score(record)`` kept. Returns ``log``, filled."""
+    t0 = time.perf_counter()
+    head.train()
+    done, best = 0, None
+    for step in range(steps):
+        x, targets = draw()
+        loss, parts = head_loss(head(x), targets)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -218,20 +234,19 @@ def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed:
         if (step + 1) % 500 == 0 or last:
             rec = {"step": step + 1, "wall_s": time.perf_counter() - t0, **evaluate()}
             log["val"].append(rec)
-            total = rec["focal"] + rec["offset"] + 0.5 * rec["size"] + rec["fg"]
-            if best is None or total < best[0]:
-                best = (total, step + 1, {k: v.detach().clone() for k, v in head.state_dict().items()})
+            if best is None or score(rec) < best[0]:
+                state = {k: v.detach().clone() for k, v in head.state_dict().items()}
+                best = (score(rec), step + 1, state)
         if progress:
             progress(step + 1, steps, float(loss.detach()))
         if last:
             break
-    # The held-out loss rises once the head overfits: keep its best evaluation.
     if best is not None:
         head.load_state_dict(best[2])
         log["best_step"] = best[1]
     head.eval()
     log["steps"], log["wall_s"] = done, time.perf_counter() - t0
-    return head, log
+    return log
 
 
 def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None, progress=None):
@@ -700,7 +715,6 @@ def train_target_head(det: LiteDetector, items: list[dict], inputs: torch.Tensor
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
     log: dict = {"train": [], "val": []}
-    t0 = time.perf_counter()
 
     def evaluate() -> dict:
         head.eval()
@@ -721,33 +735,13 @@ def train_target_head(det: LiteDetector, items: list[dict], inputs: torch.Tensor
         rec["peak_hit"] = float(np.mean(hits))
         return rec
 
-    head.train()
-    best, done = None, 0
-    for step in range(steps):
+    def draw():
         idx = rng.choice(tr, min(batch, len(tr)), replace=False).tolist()
-        loss, parts = head_loss(head(batch_inputs(idx)), [items[i]["targets"] for i in idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        done = step + 1
-        if step % 50 == 0:
-            log["train"].append({"step": step, "loss": float(loss.detach()), **parts})
-        last = step + 1 == steps or bool(time_budget_s and time.perf_counter() - t0 > time_budget_s)
-        if (step + 1) % 500 == 0 or last:
-            rec = {"step": step + 1, "wall_s": time.perf_counter() - t0, **evaluate()}
-            log["val"].append(rec)
-            if best is None or rec["peak_hit"] > best[0]:
-                state = {k: v.detach().clone() for k, v in head.state_dict().items()}
-                best = (rec["peak_hit"], step + 1, state)
-        if progress:
-            progress(step + 1, steps, float(loss.detach()))
-        if last:
-            break
-    if best is not None:
-        head.load_state_dict(best[2])
-        log["best_step"] = best[1]
-    head.eval()
-    log["steps"], log["wall_s"] = done, time.perf_counter() - t0
+        return batch_inputs(idx), [items[i]["targets"] for i in idx]
+
+    def missed(rec):
+        return -rec["peak_hit"]
+
+    _fit_head(head, opt, sched, steps, draw, evaluate, missed, log, progress, time_budget_s)
     log["pairs"] = {"train": len(tr), "val": len(val)}
     return head, log
