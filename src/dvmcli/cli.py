@@ -834,20 +834,18 @@ def bench(
         return
     if threads:
         torch.set_num_threads(threads)
-    from dvmcli.io.intrinsics import parse_K
+    from dvmcli.io.pairs import read_pairs
 
-    examples = Path(__file__).resolve().parents[2] / "examples"
+    listed_file = Path(__file__).resolve().parents[2] / "examples" / "pairs.jsonl"
     listed = {}
-    if (examples / "pairs.jsonl").is_file():
-        rows = (json.loads(x) for x in (examples / "pairs.jsonl").read_text().splitlines() if x.strip())
-        listed = {r["id"]: r for r in rows}
+    if listed_file.is_file():
+        listed = {spec.id: spec for _, spec, _ in read_pairs(listed_file) if not isinstance(spec, Exception)}
     if example not in listed:
-        names = ", ".join(sorted(listed)) or f"none (no {examples / 'pairs.jsonl'})"
+        names = ", ".join(sorted(listed)) or f"none (no {listed_file})"
         raise InputError(f"unknown example {example!r}; bundled examples: {names}")
     row = listed[example]
-    ref, query = load_image(examples / row["ref"]), load_image(examples / row["query"])
-    K = parse_K(row["K"], base_dir=examples)
-    q_box, r_box = tuple(row["bbox"]), tuple(row["ref_bbox"])
+    ref, query = load_image(row.ref), load_image(row.query)
+    K, q_box, r_box = row.K, row.bbox, row.ref_bbox
     if engine == "detect":
         import cv2
 
@@ -859,7 +857,7 @@ def bench(
         def step():
             if hasattr(det, "clear_cache"):
                 det.clear_cache()  # time the reference's features too, as a single estimate pays them
-            det(big, prompt=row.get("prompt"), reference=ref, reference_box=r_box)
+            det(big, prompt=row.prompt, reference=ref, reference_box=r_box)
 
         label = f"{name} detector, 640x480 query (the {example} example upscaled), reference box given"
         full = None
