@@ -49,6 +49,7 @@ __all__ = [
     "best_descriptor_map",
     "colour_backprojection",
     "decode",
+    "detector_parts",
     "head_inputs",
     "target_inputs",
 ]
@@ -211,6 +212,25 @@ class AppearanceHead(nn.Module):
         return x
 
 
+def detector_parts(state: dict[str, torch.Tensor]):
+    """A lite-detector weights file's parts, by key prefix: the proposal head's state dict
+    (``head.``), the appearance and target heads built and loaded (``app.``, ``tgt.``; None where
+    the file has none) and the rankers (``rank.``)."""
+
+    def part(prefix: str) -> dict[str, torch.Tensor]:
+        return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+
+    app_state, tgt_state = part("app."), part("tgt.")
+    app = tgt = None
+    if app_state:
+        app = AppearanceHead(dim=int(app_state["net.4.weight"].shape[0]))
+        app.load_state_dict(app_state)
+    if tgt_state:
+        tgt = TargetHead(width=int(tgt_state["out.weight"].shape[1]))
+        tgt.load_state_dict(tgt_state)
+    return part("head."), app, tgt, part("rank.")
+
+
 def pool_embedding(emb: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """``emb`` ``(..., D, h, w)``, ``weights`` ``(..., h, w)`` -> unit ``(..., D)`` weighted means."""
     w = weights.unsqueeze(-3)
@@ -343,21 +363,12 @@ class LiteDetector:
         if head is None and pretrained:
             rw = resolve_weights(self.config.weights)
             state = load_state_dict(rw.path)
-            head_state = {k[5:]: v for k, v in state.items() if k.startswith("head.")}
-            ranker = {k[5:]: v for k, v in state.items() if k.startswith("rank.")}
+            head_state, self.appearance, self.target, ranker = detector_parts(state)
             try:
                 self.head.load_state_dict(head_state, strict=True)
             except RuntimeError as exc:
                 first = str(exc).splitlines()[0]
                 raise WeightsError(f"{rw.path}: not lite-detector weights ({first})") from None
-            app_state = {k[4:]: v for k, v in state.items() if k.startswith("app.")}
-            if app_state:
-                self.appearance = AppearanceHead(dim=int(app_state["net.4.weight"].shape[0]))
-                self.appearance.load_state_dict(app_state)
-            tgt_state = {k[4:]: v for k, v in state.items() if k.startswith("tgt.")}
-            if tgt_state:
-                self.target = TargetHead(width=int(tgt_state["out.weight"].shape[1]))
-                self.target.load_state_dict(tgt_state)
             self.weights_name, self.sha256 = rw.name, rw.sha256
         self.head.eval()
         for part in (self.appearance, self.target):
@@ -414,17 +425,19 @@ class LiteDetector:
     # ------------------------------------------------------------------ scoring
     def rank_features(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor, boxes: np.ndarray,
                       objectness: np.ndarray, like: np.ndarray | None, ref: _Reference | None,
-                      tgt: torch.Tensor | None = None) -> np.ndarray:  # fmt: skip
+                      tgt: torch.Tensor | None = None,
+                      app: torch.Tensor | None = None) -> np.ndarray:  # fmt: skip
         """``(N, len(RANK_FEATURES))`` ranking inputs of boxes in working px.
 
         ``like``: the prompt's colour likelihood over ``work`` (:func:`_colour_map`), or None.
         ``tgt``: the target head's output ``(6, h, w)`` (:meth:`target_map`), or None.
+        ``app``: the appearance head's cell embeddings ``(D, h, w)`` of ``inp`` (the appearance
+        feature stays 0 without them).
         """
         Hc, Wc = inp.shape[-2:]
         fg = torch.sigmoid(out[5])
         fg_px = cv2.resize(fg.numpy(), (work.shape[1], work.shape[0]), interpolation=cv2.INTER_LINEAR)
         desc = inp[0, :64]
-        app = self.appearance(inp)[0] if self.appearance is not None and ref is not None else None
         feats = np.zeros((len(boxes), len(RANK_FEATURES)))
         if tgt is not None:
             t_heat = torch.sigmoid(tgt[0]).numpy()
@@ -519,7 +532,9 @@ class LiteDetector:
         out = self.head(inp)[0]
         boxes, obj = decode(out, self.config.max_proposals, self.config.min_peak)
         ref = self.reference_features(reference, reference_box) if reference is not None else None
-        tgt = self.target_map(work, inp, out, ref) if ref is not None else None
+        # The query's cell embeddings, read by the target head and the appearance feature alike.
+        app = self.appearance(inp)[0] if self.appearance is not None and ref is not None else None
+        tgt = self.target_map(work, inp, out, ref, app) if app is not None else None
         if tgt is not None and self.config.target_proposals:
             tb, _ = decode(tgt, self.config.target_proposals, self.config.min_peak)
             # Their objectness is the proposal head's heat at their centre cell: the rankers weigh
@@ -550,21 +565,21 @@ class LiteDetector:
             whole = np.array([[0.0, 0.0, float(W), float(H)]])
             top = np.array([float(obj.max()) if len(obj) else 0.0])
             rows = self.rank_features(work, inp, out, np.concatenate([boxes.reshape(-1, 4), whole]),
-                                      np.concatenate([obj, top]), like, ref, tgt)  # fmt: skip
+                                      np.concatenate([obj, top]), like, ref, tgt, app)  # fmt: skip
             feats, self.whole_image_features = rows[:-1], rows[-1]
         scale = np.array([w / W, h / H, w / W, h / H])
         return boxes * scale, feats, parsed
 
-    def target_map(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor,
-                   ref: _Reference) -> torch.Tensor | None:  # fmt: skip
+    def target_map(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor, ref: _Reference,
+                   app: torch.Tensor) -> torch.Tensor | None:  # fmt: skip
         """The target head's output ``(6, h, w)`` on a working image, or None without a target head
-        (or an appearance head, whose embedding of the reference it reads)."""
+        (or the reference's pooled embedding). ``app``: the query's cell embeddings ``(D, h, w)``."""
         emb = ref.embedding
-        if self.target is None or self.appearance is None or emb is None:
+        if self.target is None or emb is None:
             return None
         best = best_descriptor_map(inp[0, :64], ref.cells)
         colour = torch.from_numpy(colour_backprojection(work, ref.hist))[None]
-        x = target_inputs(inp, out[None], self.appearance(inp), emb[None], best[None], colour[None])
+        x = target_inputs(inp, out[None], app[None], emb[None], best[None], colour[None])
         return self.target(x)[0]
 
     def _refined(self, boxes: np.ndarray, obj: np.ndarray, out: torch.Tensor):

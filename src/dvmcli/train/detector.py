@@ -36,6 +36,7 @@ from dvmcli.detect.lite import (
     TargetHead,
     best_descriptor_map,
     colour_backprojection,
+    detector_parts,
     head_inputs,
     target_inputs,
 )
@@ -387,7 +388,6 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     """
     from safetensors.torch import save_file
 
-    from dvmcli.detect.lite import AppearanceHead
     from dvmcli.weights import load_state_dict, resolve_weights
 
     if not folders:
@@ -400,16 +400,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     t0 = time.perf_counter()
     head, app, tgt = ProposalHead(), None, None
     if init is not None:
-        state = load_state_dict(resolve_weights(init).path)
-        head.load_state_dict({k[5:]: v for k, v in state.items() if k.startswith("head.")})
-        app_state = {k[4:]: v for k, v in state.items() if k.startswith("app.")}
-        if app_state:
-            app = AppearanceHead(dim=int(app_state["net.4.weight"].shape[0]))
-            app.load_state_dict(app_state)
-        tgt_state = {k[4:]: v for k, v in state.items() if k.startswith("tgt.")}
-        if tgt_state:
-            tgt = TargetHead(width=int(tgt_state["out.weight"].shape[1]))
-            tgt.load_state_dict(tgt_state)
+        head_state, app, tgt, _ = detector_parts(load_state_dict(resolve_weights(init).path))
+        head.load_state_dict(head_state)
     log: dict = {"steps": 0}
     app_log: dict = {"steps": 0}
     tgt_log: dict = {"steps": 0}
