@@ -419,24 +419,27 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
         if steps > 0:
             head, log = train_head(data, steps, batch, lr, seed, init=head, time_budget_s=time_budget_s,
                                    progress=tick("head"))  # fmt: skip
+        # Where each folder's scenes start in the cache (cache_scene_inputs: two views a scene).
+        scenes = [
+            sum(1 for x in (Path(f) / "scenes.jsonl").read_text().splitlines() if x.strip()) for f in folders
+        ]
+        offsets = [2 * sum(scenes[:k]) for k in range(len(folders))]
         if app_steps > 0:
-            items, offset = [], 0
+            items = []
             per = max(1, app_pairs // len(folders))
-            for f in folders:
+            for f, offset in zip(folders, offsets, strict=True):
                 items += appearance_pairs(
                     Path(f), data["inputs"], offset, limit=per, progress=tick("appearance pairs")
                 )
-                offset += 2 * sum(1 for x in (Path(f) / "scenes.jsonl").read_text().splitlines() if x.strip())
             app, app_log = train_appearance(items, app_steps, seed=seed, progress=tick("appearance"),
                                             time_budget_s=time_budget_s)  # fmt: skip
         if target_steps > 0:
             frozen = LiteDetector(head=head, appearance=app)  # the heads given: no weights are read
-            items, offset = [], 0
+            items = []
             per = max(1, target_pairs_n // len(folders))
-            for f in folders:
+            for f, offset in zip(folders, offsets, strict=True):
                 items += target_pairs(frozen, Path(f), data["inputs"], offset, limit=per,
                                       progress=tick("target pairs"))  # fmt: skip
-                offset += 2 * sum(1 for x in (Path(f) / "scenes.jsonl").read_text().splitlines() if x.strip())
             if not items:
                 raise ValueError("no scene pair shows its target: nothing to train the target head on")
             tgt, tgt_log = train_target_head(frozen, items, data["inputs"], target_steps, batch, lr,
@@ -642,16 +645,15 @@ def target_pairs(det: LiteDetector, folder: Path, inputs: torch.Tensor, cache_of
     rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
     rows = rows[:limit] if limit else rows
     g = size // STRIDE
-    scenes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    items = []
+    cur_sid, items = None, []
     for n, r in enumerate(rows, 1):
         sid, k = r["id"].rsplit("-t", 1)
-        if sid not in scenes:
+        if sid != cur_sid:  # the last scene read is kept: a scene's pairs follow one another
             img = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
             lab = np.asarray(Image.open(folder / r["query"].replace(".png", "_labels.png")))
-            scenes = {sid: (cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR),
-                            cv2.resize(lab, (size, size), interpolation=cv2.INTER_NEAREST))}  # fmt: skip
-        work, lab = scenes[sid]
+            work = cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
+            lab = cv2.resize(lab, (size, size), interpolation=cv2.INTER_NEAREST)
+            cur_sid = sid
         t = centernet_targets((lab == int(k) + 1).astype(np.uint8), g, g)
         if len(t["centres"]) != 1:
             continue  # the target is hidden, or too small to label
