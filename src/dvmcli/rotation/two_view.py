@@ -52,10 +52,14 @@ def rays(p: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def _kabsch_rays(b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
-    """Rotation ``R`` minimising ``sum |b1 - R b0|^2`` over unit rays (no centring: rays share the origin)."""
-    U, _, Vt = np.linalg.svd(b1.T @ b0)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])  # reflection fix
-    return U @ D @ Vt
+    """Rotation ``R`` minimising ``sum |b1 - R b0|^2`` over unit rays (no centring: rays share the origin).
+
+    ``(..., N, 3)`` rays -> ``(..., 3, 3)``, so a batch of RANSAC hypotheses is solved at once.
+    (The torch twin for point sets is :func:`dvmcli.geometry.weighted_procrustes`.)
+    """
+    U, _, Vt = np.linalg.svd(np.swapaxes(b1, -1, -2) @ b0)
+    U[..., :, 2] *= np.sign(np.linalg.det(U @ Vt))[..., None]  # reflection fix: U diag(1, 1, d) Vt
+    return U @ Vt
 
 
 def _ray_error_px(R: np.ndarray, b0: np.ndarray, b1: np.ndarray, f: float) -> np.ndarray:
@@ -75,11 +79,7 @@ def _fit_rotation(b0, b1, f, thr_px, seed) -> tuple[np.ndarray, np.ndarray]:
     best, best_in = np.eye(3), np.zeros(n, bool)
     picks = np.array([rng.choice(n, 2, replace=False) for _ in range(min(200, n * (n - 1) // 2))])
     if len(picks):
-        H = np.einsum("hki,hkj->hij", b1[picks], b0[picks])  # (h, 3, 3) cross-covariances
-        U, _, Vt = np.linalg.svd(H)
-        d = np.sign(np.linalg.det(U @ Vt))
-        U[:, :, 2] *= d[:, None]  # reflection fix: U diag(1, 1, d) Vt
-        Rs = U @ Vt
+        Rs = _kabsch_rays(b0[picks], b1[picks])  # (h, 3, 3)
         cos = np.clip(np.einsum("hij,nj,ni->hn", Rs, b0, b1), -1.0, 1.0)
         counts = (np.arccos(cos) * f < thr_px).sum(1)
         k = int(np.argmax(counts))
