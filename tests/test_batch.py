@@ -87,6 +87,29 @@ def test_address_needs_the_ray_engine(tmp_path):
     assert r.exit_code == 2 and "--address needs --engine ray" in r.output
 
 
+def test_worker_processes_write_what_one_process_writes(tmp_path):
+    p = pairs_file(tmp_path, 6, broken=True)
+    one, two = tmp_path / "one.jsonl", tmp_path / "two.jsonl"
+    r1 = run("batch", "--pairs", p, "-o", one, "--no-timings", "--workers", "1", *FAST)
+    r2 = run("batch", "--pairs", p, "-o", two, "--no-timings", "--workers", "2", "--threads", "1", *FAST)
+    assert r1.exit_code == r2.exit_code == 1, r2.output  # the broken and duplicate lines
+    assert "2 processes" in r2.stderr
+    assert one.read_bytes() == two.read_bytes()
+    r = run("batch", "--pairs", p, "-o", two, "--engine", "ray", "--workers", "2")
+    assert r.exit_code == 2 and "--workers is for the local engine" in r.output
+
+
+def test_default_workers_follow_cores_and_pairs(monkeypatch):
+    from dvmcli.batch import pool
+
+    monkeypatch.setattr(pool, "available_cores", lambda: 2)
+    assert pool.default_workers(1000) == 2
+    assert pool.default_workers(20) == 1  # too few pairs to pay for a second start-up
+    assert pool.default_workers(1000, device="cuda") == 1
+    monkeypatch.setattr(pool, "available_cores", lambda: 64)
+    assert pool.default_workers(10_000) == 4
+
+
 @pytest.fixture(scope="module")
 def local_ray():
     import ray

@@ -235,3 +235,15 @@ def test_bench_runs():
     r = run("bench", "--runs", "1", "--json", "--example", "mug", "--features", "xfeat")
     assert r.exit_code == 0 and "the mug example" in json.loads(r.stdout)["what"], r.stderr
     one_line_error(run("bench", "--example", "nope"), contains="bundled examples: domino, duck, mug")
+
+
+def test_bench_batch_engine_times_one_and_several_processes(tmp_path):
+    r = run("bench", "--engine", "batch", "--pairs", "4", "--workers", "2", "--features", "xfeat", "--json")
+    assert r.exit_code == 0, r.stderr
+    rows = json.loads(r.stdout)
+    assert [(x["engine"], x["workers"]) for x in rows] == [("local", 1), ("local", 2)]
+    assert all(x["pairs"] == 4 and x["failed"] == 0 and x["pairs_per_s"] > 0 for x in rows)
+    assert rows[0]["ratio_to_first"] == 1.0
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text("{not json\n")
+    one_line_error(run("bench", "--engine", "batch", "--pairs-file", empty), contains="no readable pairs")

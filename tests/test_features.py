@@ -11,7 +11,9 @@ from dvmcli.errors import WeightsError
 from dvmcli.features import (
     EXTRACTORS,
     MATCHERS,
+    PRECISIONS,
     Features,
+    compute_dtype,
     default_matcher,
     get_extractor,
     get_matcher,
@@ -150,14 +152,62 @@ def test_missing_wheel_gives_an_install_hint(monkeypatch):
         weight_path("xfeat")
 
 
+def test_weight_files_are_known_without_building():
+    from dvmcli.features import weight_files
+
+    for name in EXTRACTORS.names():
+        m = default_matcher(name)
+        ex, mt = get_extractor(name, pretrained=False), get_matcher(m, name, pretrained=False)
+        assert weight_files(name, m) == (*ex.sources, *mt.sources), name
+
+
+def test_precision_names(monkeypatch):
+    assert PRECISIONS == ("auto", "fp32", "bf16")
+    assert compute_dtype("fp32") == torch.float32 and compute_dtype("bf16") == torch.bfloat16
+    with pytest.raises(ValueError, match="valid names: auto, fp32, bf16"):
+        compute_dtype("fp16")
+    # "auto" follows the CPU: bfloat16 only where it has the instructions
+    import dvmcli.features as features
+
+    for native, want in ((True, torch.bfloat16), (False, torch.float32)):
+        monkeypatch.setattr(features, "native_bf16", lambda native=native: native)
+        assert compute_dtype("auto") == compute_dtype(None) == want
+
+
+def test_precision_reaches_the_networks(monkeypatch):
+    ex = get_extractor("xfeat", pretrained=False, precision="bf16")
+    assert ex.dtype == torch.bfloat16
+    f = ex(textured(128))
+    assert f.descriptors.dtype == torch.float32 and f.keypoints.dtype == np.float64  # outputs stay float
+    import dvmcli.features as features
+
+    monkeypatch.setattr(features, "native_bf16", lambda: True)
+    auto = get_matcher("lighterglue", "xfeat", pretrained=False)
+    # bfloat16 only where oneDNN reuses its kernels: two full, equal budgets
+    assert auto.uses_bf16(1024, 1024) and auto.uses_bf16(512, 512)
+    assert not auto.uses_bf16(1024, 1000) and not auto.uses_bf16(700, 700)
+    forced = get_matcher("lighterglue", "xfeat", pretrained=False, precision="bf16")
+    assert forced.uses_bf16(700, 650)
+    fp32 = get_matcher("lighterglue", "xfeat", pretrained=False, precision="fp32")
+    assert not fp32.uses_bf16(1024, 1024)
+    pts = 4 + np.random.default_rng(0).random((64, 2)) * 120
+    d = torch.nn.functional.normalize(torch.randn(64, 64), dim=1)
+    side = Features(pts, d, np.ones(64, np.float32), (128, 128), "xfeat")
+    forced(side, side)
+    assert forced.model.conf.mp is True and forced.model.conf.width_confidence == -1  # unpruned
+    fp32(side, side)
+    assert fp32.model.conf.mp is False and fp32.model.conf.width_confidence == 0.95
+
+
 @needs_wheels
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("name", ["xfeat", "aliked-n16"])
-def test_pretrained_matcher_recovers_a_known_shift(name):
-    """A shifted copy of a texture: matched keypoints differ by the shift."""
+def test_pretrained_matcher_recovers_a_known_shift(name, precision):
+    """A shifted copy of a texture: matched keypoints differ by the shift, in both precisions."""
     img = textured(288, seed=1)
     a, b = img[16:272, 16:272], img[6:262, 22:278]  # b = a shifted by (+6, -10) px in (x, y)
-    ex = get_extractor(name, max_keypoints=512)
-    m = get_matcher(default_matcher(name), name)
+    ex = get_extractor(name, max_keypoints=512, precision=precision)
+    m = get_matcher(default_matcher(name), name, precision=precision)
     fa, fb = ex(a), ex(b)
     mm = m(fa, fb)
     assert len(mm) > 100

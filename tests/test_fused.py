@@ -109,6 +109,8 @@ def test_options_a_backend_does_not_use_are_errors():
     assert "Traceback" not in r.output
     r = run(*base, "--rotation", "dvmnet", "--features", "xfeat")
     assert r.exit_code == 2 and "--features does not apply to the 'dvmnet' rotation backend" in r.output
+    r = run(*base, "--rotation", "dvmnet", "--precision", "bf16")
+    assert r.exit_code == 2 and "--precision does not apply to the 'dvmnet' rotation backend" in r.output
     r = run(*base, "--features", "superglue")
     assert r.exit_code == 2 and "valid names: aliked-n16" in r.output
 
@@ -163,14 +165,15 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
 
     be = FeatureMatching(features="xfeat,aliked-n16")
     assert len(be.stages) == 2 and "aliked-lightglue" in be.weights_name
+    assert be.stages[1] is None  # built when first needed
     calls = []
-    second = be.stages[1][0]
+    second, second_matcher = be.stage(1)
 
     def spy(img):
         calls.append(img.shape)
         return second(img)
 
-    be.stages[1] = (spy, be.stages[1][1])
+    be.stages[1] = (spy, second_matcher)
     img = textured(256, seed=6)
     K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
     assert be(img, img.copy(), K, K).confidence > 0.9 and calls == []  # XFeat was sure

@@ -158,6 +158,7 @@ class Estimator:
             weights=config.weights,
             features=config.features,
             fallback=config.fallback,
+            precision=config.precision,
             device=config.device,
         )
         est = cls(config, backend)

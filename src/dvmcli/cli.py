@@ -100,6 +100,15 @@ def estimation_options(f):
             help="Fused backend, where the matcher is unsure: the identity (default), the voxel network, "
             "or the network with the matches that agree with it in 3-D.",
         ),
+        click.option(
+            "--precision",
+            type=click.Choice(["auto", "fp32", "bf16"]),
+            default=None,
+            expose_value=False,
+            callback=_store_meta,
+            help="Matching backends: what the learned features and LightGlue compute in; auto "
+            "(default): bf16 where the CPU has it natively, else fp32.",
+        ),
         click.option("--device", default="cpu", show_default=True, type=click.Choice(["cpu", "cuda"])),
         click.option(
             "--no-timings",
@@ -124,7 +133,8 @@ def _estimator(weights, detector, rotation, device, no_timings=False, features=N
     meta = click.get_current_context().meta
     return Estimator.from_pretrained(
         weights=weights, rotation=rotation, detector=detector, device=device, record_timings=not no_timings,
-        features=features, fallback=meta.get("dvm.fallback"), detector_ranking=meta.get("dvm.ranking"),
+        features=features, fallback=meta.get("dvm.fallback"), precision=meta.get("dvm.precision"),
+        detector_ranking=meta.get("dvm.ranking"),
         detector_weights=meta.get("dvm.detector_weights"), proposal_model=meta.get("dvm.proposal_model"),
         ranker_model=meta.get("dvm.ranker_model"),
         ref_detection="auto" if meta.get("dvm.detect_ref") else "never",
@@ -265,12 +275,16 @@ def estimate(ref, query, prompt, K, K_ref, bbox, ref_bbox, ref_rotation, extra_r
 @click.option("--actors", type=click.IntRange(1), default=2, show_default=True, help="Ray actors.")
 @click.option("--shard", default=None, metavar="K/N",
               help="Only shard K of N of the ids (by a hash); N runs cover every id once.")  # fmt: skip
+@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
+              help="Local engine processes (0: one per core, at most 4, one for fewer than 16 pairs "
+                   "per worker or on a GPU).")  # fmt: skip
 @click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
-              help="torch threads of the local engine (0: default); Ray actors use 1 each.")  # fmt: skip
+              help="torch threads of each local process (0: the cores shared out); Ray actors use "
+                   "1 each.")  # fmt: skip
 @estimation_options
 def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref_bbox,
-          ref_rotation, ref_depth, engine, address, actors, shard, threads, weights, detector, rotation,
-          features, device, no_timings) -> None:  # fmt: skip
+          ref_rotation, ref_depth, engine, address, actors, shard, workers, threads, weights, detector,
+          rotation, features, device, no_timings) -> None:  # fmt: skip
     """Estimate many pairs: a pairs file (--pairs) or REF and a folder of queries."""
     from dvmcli.batch import (
         ResultsWriter,
@@ -289,6 +303,8 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
         raise click.UsageError("give either --pairs PAIRS.jsonl or REF QUERY_DIR (not both)")
     if engine == "local" and (address is not None):
         raise click.UsageError("--address needs --engine ray")
+    if engine == "ray" and workers:
+        raise click.UsageError("--workers is for the local engine (the Ray engine has --actors)")
     if pairs is not None:
         items = list(pairs_items(pairs))
     else:
@@ -307,10 +323,6 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
         items = list(folder_items(ref, query_dir, common))
     if shard is not None:
         items = shard_items(items, *parse_shard(shard))
-    if engine == "local" and threads:
-        import torch
-
-        torch.set_num_threads(threads)
     # Built here for the Ray engine too: bad options fail before any worker starts,
     # and the workers get this estimator's config.
     est = _estimator(weights, detector, rotation, device, no_timings, features)
@@ -320,15 +332,29 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
     output.parent.mkdir(parents=True, exist_ok=True)
     todo = pending_items(items, done)
     console = _console()
+    if engine == "local":
+        from dvmcli.batch.pool import available_cores, default_workers
+
+        workers = workers or default_workers(len(todo), device)
+        threads = threads or max(1, available_cores() // workers)
+        if workers == 1:
+            import torch
+
+            torch.set_num_threads(threads)
 
     def failed(pid: str, msg: str) -> None:
         console.print(f"[red]failed[/] {pid}: {msg}", highlight=False, markup=True)
 
     with open(output, "a", encoding="utf-8") as fh, _progress() as progress:
-        task = progress.add_task(f"pairs ({engine})", total=len(todo))
+        how = f"{engine}, {workers} processes" if engine == "local" and workers > 1 else engine
+        task = progress.add_task(f"pairs ({how})", total=len(todo))
         writer = ResultsWriter(fh, done, overlays, failed)
         advance = lambda: progress.advance(task)  # noqa: E731
-        if engine == "local":
+        if engine == "local" and workers > 1:
+            from dvmcli.batch.pool import run_processes
+
+            run_processes(est.config, todo, writer, advance, workers=workers, threads_per_worker=threads)
+        elif engine == "local":
             run_local(est, todo, writer, advance)
         else:
             from dvmcli.batch.ray_engine import run_ray
@@ -780,11 +806,18 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
     "--config", "model_config", default=None, help="Time a randomly initialised DVMNet config instead."
 )
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-@click.option("--engine", type=click.Choice(["pair", "ray", "detect"]), default="pair", show_default=True,
-              help="pair: time one pair; ray: batch pairs/s locally and on 1 and 2 Ray actors; "
-                   "detect: the detector on a 640x480 query.")  # fmt: skip
+@click.option("--engine", type=click.Choice(["pair", "batch", "ray", "detect"]), default="pair",
+              show_default=True,
+              help="pair: time one pair; batch: pairs/s of the local engine in one process and in "
+                   "--workers processes; ray: the same and 1 and 2 Ray actors; detect: the detector "
+                   "on a 640x480 query.")  # fmt: skip
 @click.option("--pairs", "n_pairs", type=click.IntRange(1), default=240, show_default=True,
-              help="--engine ray: pairs to run (the bundled examples, cycled).")  # fmt: skip
+              help="--engine batch or ray: pairs to run (the pairs file's lines, cycled).")  # fmt: skip
+@click.option("--pairs-file", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="--engine batch or ray: the pairs to cycle (default: the bundled examples, with "
+                   "their boxes).")  # fmt: skip
+@click.option("--workers", type=click.IntRange(2), default=2, show_default=True,
+              help="--engine batch or ray: the local engine's processes in the second run.")  # fmt: skip
 @click.option(
     "--example",
     default="duck",
@@ -799,6 +832,8 @@ def bench(
     as_json,
     engine,
     n_pairs,
+    pairs_file,
+    workers,
     example,
     weights,
     detector,
@@ -809,7 +844,8 @@ def bench(
 ) -> None:
     """Time one pair: the rotation backend alone and the whole estimate (a bundled example, --example).
 
-    With --engine ray: pairs/s of the local engine and of 1 and 2 Ray actors, start-up included.
+    With --engine batch: pairs/s of the local engine in one process and in --workers
+    processes; --engine ray adds 1 and 2 Ray actors. Start-up is included.
     """
     import statistics
     import time
@@ -820,17 +856,26 @@ def bench(
     from dvmcli.crop import crop_square
     from dvmcli.io.images import load_image
 
-    if engine == "ray":
+    if engine in ("batch", "ray"):
         from dvmcli.batch import bench_engines, example_items
 
+        if engine == "ray":
+            from dvmcli.batch.ray_engine import ray_available
+
+            if not ray_available():
+                raise InputError("--engine ray needs the optional extra: pip install 'dvmcli[ray]'")
         est = _estimator(weights, detector, rotation, device, no_timings, features)  # bad options fail here
-        rows = bench_engines(est.config, example_items(n_pairs))
+        if threads:
+            torch.set_num_threads(threads)  # of the one-process run; workers and actors use 1 each
+        runs = (("local", 1), ("local", workers)) + ((("ray", 1), ("ray", 2)) if engine == "ray" else ())
+        rows = bench_engines(est.config, example_items(n_pairs, pairs_file), runs)
         if as_json:
             click.echo(json.dumps(rows, indent=2))
             return
         for r in rows:
-            click.echo(f"{r['engine']:5s} actors={r['actors']} {r['pairs']} pairs in {r['wall_s']:.1f} s: "
-                       f"{r['pairs_per_s']:.2f} pairs/s ({r['ratio_to_local']:.2f}x local)")  # fmt: skip
+            what = f"{r['engine']} x{r['workers']}"
+            click.echo(f"{what:9s} {r['pairs']} pairs in {r['wall_s']:.1f} s: {r['pairs_per_s']:.2f} pairs/s "
+                       f"({r['ratio_to_first']:.2f}x the first)")  # fmt: skip
         return
     if threads:
         torch.set_num_threads(threads)

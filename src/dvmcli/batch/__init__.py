@@ -239,26 +239,23 @@ def merge_results(inputs: list[Path], output: Path) -> dict:
     return {"ids": len(seen), "duplicates": dup, "errors": errors, "torn": torn}
 
 
-def example_items(n: int) -> list[Item]:
-    """``n`` pairs cycling over the bundled examples, with their ground-truth boxes (for benchmarks)."""
+def example_items(n: int, pairs: Path | None = None) -> list[Item]:
+    """``n`` pairs cycling over the lines of ``pairs`` (default: the bundled examples, with
+    their ground-truth boxes), for benchmarks; ids get a running number so none repeats."""
     root = Path(__file__).resolve().parents[3] / "examples"
-    names = ("duck", "domino", "soccerball")
-    if not all((root / x / "gt.json").is_file() for x in names):
-        raise InputError(f"bundled examples not found in {root}")
-    out = []
-    for i in range(n):
-        ex = root / names[i % len(names)]
-        g = json.loads((ex / "gt.json").read_text())
-        spec = {"ref": str(ex / "ref.png"), "query": str(ex / "query.png"), "K": str(ex / "K.json"),
-                "bbox": g["bbox"], "ref_bbox": g["ref_bbox"]}  # fmt: skip
-        out.append((f"{names[i % len(names)]}-{i:05d}", spec))
-    return out
+    pairs = Path(pairs) if pairs is not None else root / "pairs.jsonl"
+    good = [(pid, spec) for pid, spec in pairs_items(pairs) if not isinstance(spec, InputError)]
+    if not good:
+        raise InputError(f"no readable pairs in {pairs}")
+    return [(f"{good[i % len(good)][0]}-{i:05d}", good[i % len(good)][1]) for i in range(n)]
 
 
-def bench_engines(config, items: list[Item], actors: tuple[int, ...] = (1, 2)) -> list[dict]:
-    """Pairs/s of the local engine and of the Ray engine with each actor count, start-up included.
+def bench_engines(config, items: list[Item], runs: tuple[tuple[str, int], ...]) -> list[dict]:
+    """Pairs/s of each engine run, start-up included: ``("local", n)`` is the local engine
+    with ``n`` processes (1: this process, all cores; more: one thread each), ``("ray", n)``
+    the Ray engine with ``n`` actors. The first run is the baseline of ``ratio_to_first``.
 
-    Each run starts from nothing (its own estimator, and a fresh local Ray for
+    Each run starts from nothing (its own estimator or workers, and a fresh local Ray for
     each Ray run), writes to a temporary file, and is timed end to end.
     """
     import tempfile
@@ -268,25 +265,28 @@ def bench_engines(config, items: list[Item], actors: tuple[int, ...] = (1, 2)) -
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        runs = [("local", 0), *(("ray", a) for a in actors)]
-        for engine, n_act in runs:
-            out = Path(tmp) / f"{engine}-{n_act}.jsonl"
+        for engine, n in runs:
+            out = Path(tmp) / f"{engine}-{n}.jsonl"
             t0 = time.perf_counter()
             with open(out, "w", encoding="utf-8") as fh:
                 writer = ResultsWriter(fh, set())
-                if engine == "local":
+                if engine == "local" and n == 1:
                     run_local(Estimator.from_pretrained(config=config), items, writer, lambda: None)
+                elif engine == "local":
+                    from dvmcli.batch.pool import run_processes
+
+                    run_processes(config, items, writer, lambda: None, workers=n)
                 else:
                     import ray
 
                     from dvmcli.batch.ray_engine import run_ray
 
-                    run_ray(config, items, writer, lambda: None, actors=n_act)
+                    run_ray(config, items, writer, lambda: None, actors=n)
                     ray.shutdown()
             wall = time.perf_counter() - t0
-            rows.append({"engine": engine, "actors": n_act, "pairs": len(items), "wall_s": wall,
+            rows.append({"engine": engine, "workers": n, "pairs": len(items), "wall_s": wall,
                          "pairs_per_s": len(items) / wall, "failed": writer.n_fail})  # fmt: skip
     base = rows[0]["pairs_per_s"]
     for r in rows:
-        r["ratio_to_local"] = r["pairs_per_s"] / base
+        r["ratio_to_first"] = r["pairs_per_s"] / base
     return rows

@@ -16,7 +16,9 @@ Backends are named in two registries, :data:`EXTRACTORS` and
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
+from functools import cache
 from typing import Protocol
 
 import numpy as np
@@ -27,15 +29,19 @@ from dvmcli.registry import Registry
 __all__ = [
     "EXTRACTORS",
     "MATCHERS",
+    "PRECISIONS",
     "DenseFeatures",
     "Extractor",
     "Features",
     "Matcher",
     "Matches",
+    "autocast",
+    "compute_dtype",
     "default_matcher",
     "get_extractor",
     "get_matcher",
     "register_builtin_backends",
+    "weight_files",
 ]
 
 
@@ -94,6 +100,43 @@ class Matcher(Protocol):
     def __call__(self, f0: Features, f1: Features) -> Matches: ...
 
 
+# "auto": bfloat16 where the CPU computes it natively (AVX512-BF16 or AMX), for XFeat's
+# convolutions (one crop size, so oneDNN's per-shape kernels are reused) and for LightGlue on
+# pairs of full point budgets (dvmcli.features.matchers); float32 elsewhere. "bf16" forces
+# it on both, "fp32" on neither. ALIKED stays float32 (its top-k lost points under autocast).
+# Measured in the README ("Speed").
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@cache
+def native_bf16() -> bool:
+    """Whether this CPU has bfloat16 instructions (AVX512-BF16 or AMX tiles)."""
+    cpu = getattr(torch, "cpu", None)
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(cpu, n, lambda: False)()) for n in probes)
+
+
+def compute_dtype(precision: str | None) -> torch.dtype:
+    """The dtype a learned feature network computes in for ``precision`` (None: "auto").
+
+    Raises:
+        ValueError: an unknown name (the message lists the valid ones).
+    """
+    precision = precision or "auto"
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; valid names: {', '.join(PRECISIONS)}")
+    if precision == "auto":
+        return torch.bfloat16 if native_bf16() else torch.float32
+    return torch.bfloat16 if precision == "bf16" else torch.float32
+
+
+def autocast(dtype: torch.dtype):
+    """CPU autocast to ``dtype`` (a no-op context for float32)."""
+    if dtype == torch.float32:
+        return contextlib.nullcontext()
+    return torch.autocast("cpu", dtype=dtype)
+
+
 EXTRACTORS: Registry[Extractor] = Registry("feature extractor")
 MATCHERS: Registry[Matcher] = Registry("feature matcher")
 
@@ -125,6 +168,15 @@ def default_matcher(extractor: str) -> str:
     register_builtin_backends()
     EXTRACTORS.get(extractor)  # ValueError for unknown names
     return _DEFAULT_MATCHER.get(extractor, "mnn")
+
+
+def weight_files(extractor: str, matcher: str) -> tuple[str, ...]:
+    """The weight files (``sources.WEIGHT_FILES`` names) that ``extractor`` with ``matcher``
+    loads, known without building either (their ``sources`` attributes, joined)."""
+    from dvmcli.features.matchers import lightglue_checkpoint
+    from dvmcli.features.sources import WEIGHT_FILES
+
+    return ((extractor,) if extractor in WEIGHT_FILES else ()) + lightglue_checkpoint(matcher, extractor)
 
 
 def get_matcher(name: str, extractor: str, **kwargs) -> Matcher:

@@ -8,10 +8,10 @@ import numpy as np
 import torch
 
 from dvmcli.errors import WeightsError
-from dvmcli.features import MATCHERS, Features, Matches
+from dvmcli.features import MATCHERS, Features, Matches, compute_dtype
 from dvmcli.features.sources import load_weights
 
-__all__ = ["LightGlueMatcher", "MutualNearestNeighbour", "lightglue_state_dict"]
+__all__ = ["LightGlueMatcher", "MutualNearestNeighbour", "lightglue_checkpoint", "lightglue_state_dict"]
 
 # Architecture of each LightGlue checkpoint (the wheels' files carry no config).
 _LIGHTGLUE_ARCH = {
@@ -25,6 +25,12 @@ _LIGHTGLUE_FOR = {
     "lighterglue": {"xfeat": "xfeat-lighterglue"},
     "lightglue": {"aliked-n16": "aliked-lightglue", "disk": "disk-lightglue"},
 }
+
+
+def lightglue_checkpoint(matcher: str, extractor: str) -> tuple[str, ...]:
+    """The weight file ``matcher`` loads for ``extractor``'s descriptors (empty: none, or no such pair)."""
+    name = _LIGHTGLUE_FOR.get(matcher, {}).get(extractor)
+    return (name,) if name else ()
 
 
 def lightglue_state_dict(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -54,6 +60,7 @@ class LightGlueMatcher:
         extractor: str,
         filter_threshold: float = 0.1,
         pretrained: bool = True,
+        precision: str | None = None,
         **_: object,
     ) -> None:
         from kornia.feature import LightGlue
@@ -68,7 +75,16 @@ class LightGlueMatcher:
         self.checkpoint = table[extractor]
         self.sources = (self.checkpoint,)
         arch = _LIGHTGLUE_ARCH[self.checkpoint]
+        # kornia's mixed precision autocasts to bfloat16 on a CPU, where oneDNN prepares kernels
+        # per input shape. Point pruning gives every layer new shapes, and so do crops with
+        # fewer points than the budget: there bfloat16 ran slower than float32 (fox, 16 pairs,
+        # 1,024 points, 1 thread: 174 ms a pair pruned, 84 unpruned; float32 pruned: 123).
+        # So bfloat16 runs unpruned, and under "auto" only on pairs whose two point counts are
+        # one round budget (equal, a multiple of 256), the shapes oneDNN has seen before.
+        self.precision = precision or "auto"
+        self.bf16 = compute_dtype(precision) == torch.bfloat16  # "auto" with native bf16, or "bf16"
         self.model = LightGlue(features=None, filter_threshold=filter_threshold, **arch)
+        self._width_confidence = self.model.conf.width_confidence
         if pretrained:
             state = lightglue_state_dict(load_weights(self.checkpoint))
             res = self.model.load_state_dict(state, strict=False)
@@ -90,10 +106,19 @@ class LightGlueMatcher:
             "image_size": torch.tensor([f.image_size], dtype=torch.float32),
         }
 
+    def uses_bf16(self, n0: int, n1: int) -> bool:
+        """Whether a pair with ``n0`` and ``n1`` points runs in bfloat16 (unpruned)."""
+        if self.precision == "auto":
+            return self.bf16 and n0 == n1 and n0 % 256 == 0
+        return self.bf16
+
     @torch.inference_mode()
     def __call__(self, f0: Features, f1: Features) -> Matches:
         if len(f0) == 0 or len(f1) == 0:
             return _empty(self.name)
+        bf16 = self.uses_bf16(len(f0), len(f1))
+        self.model.conf.mp = bf16
+        self.model.conf.width_confidence = -1 if bf16 else self._width_confidence
         out = self.model({"image0": self._side(f0), "image1": self._side(f1)})
         m = out["matches"][0].cpu().numpy().astype(np.int64)
         s = out["scores"][0].float().cpu().numpy()

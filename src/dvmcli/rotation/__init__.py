@@ -35,7 +35,7 @@ class RotationBackend(Protocol):
     input_size: int  # side of the square crops it wants, pixels
     weights_name: str | None  # weights it runs with, None for classical methods
     sha256: str | None  # sha256 of the weights file
-    accepts: frozenset[str]  # which of the options "weights", "features" it uses
+    accepts: frozenset[str]  # which of the options "weights", "features", "fallback", "precision" it uses
 
     def __call__(
         self, ref_crop: np.ndarray, query_crop: np.ndarray, K_ref: np.ndarray, K_query: np.ndarray
@@ -51,20 +51,21 @@ def get_rotation_backend(
     weights: str | None = None,
     features: str | None = None,
     fallback: str | None = None,
+    precision: str | None = None,
     **kwargs,
 ) -> RotationBackend:
     """Instantiate the rotation backend ``name`` (ValueError lists the valid names).
 
     Raises:
-        InputError: ``weights``, ``features`` or ``fallback`` given to a backend that
-            does not use it (never silently ignored).
+        InputError: ``weights``, ``features``, ``fallback`` or ``precision`` given to a
+            backend that does not use it (never silently ignored).
     """
     # Importing here registers the built-in backends without import-time cost
     # for users of the registry alone.
     register_builtin_backends()
     factory = ROTATIONS.get(name)
     accepts = getattr(factory, "accepts", frozenset())
-    given = (("weights", weights), ("features", features), ("fallback", fallback))
+    given = (("weights", weights), ("features", features), ("fallback", fallback), ("precision", precision))
     opts = {k: v for k, v in given if v is not None}
     for option in opts:
         if option not in accepts:

@@ -101,7 +101,7 @@ class FusedRotation:
 
     name = "fused"
     # --weights names the network's weights, so it needs a network fallback (checked below).
-    accepts = frozenset({"features", "weights", "fallback"})
+    accepts = frozenset({"features", "weights", "fallback", "precision"})
 
     def __init__(
         self,
@@ -110,6 +110,7 @@ class FusedRotation:
         device: str = "cpu",
         fusion: FusionConfig | None = None,
         fallback: str | None = None,
+        precision: str | None = None,
         **_: object,
     ) -> None:
         from dvmcli.rotation.dvmnet import DVMNetRotation
@@ -123,7 +124,7 @@ class FusedRotation:
                 "--weights names the voxel network's weights, which the fused backend runs only with "
                 "--fallback network or --fallback matches"
             )
-        self.matcher = FeatureMatching(features=features)
+        self.matcher = FeatureMatching(features=features, precision=precision)
         self.network = None
         self.input_size = self.matcher.input_size  # the network's crop is resized from this one
         self.weights_name, self.sha256 = self.matcher.weights_name, self.matcher.sha256

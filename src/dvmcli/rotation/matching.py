@@ -87,11 +87,12 @@ class FeatureMatching:
     """Local features + matcher (default xfeat + LighterGlue), essential matrix or pure rotation."""
 
     name = "matching"
-    accepts = frozenset({"features"})
+    accepts = frozenset({"features", "precision"})
 
     def __init__(
         self,
         features: str | None = None,
+        precision: str | None = None,
         matcher: str | None = None,
         input_size: int | None = None,
         max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
@@ -100,7 +101,7 @@ class FeatureMatching:
         seed: int = 0,
         **_: object,
     ) -> None:
-        from dvmcli.features import default_matcher, get_extractor, get_matcher
+        from dvmcli.features import default_matcher, get_extractor, get_matcher, weight_files
         from dvmcli.features.sources import sha256
 
         # "a,b": a cascade; b runs only where a is not confident (CASCADE_STOP).
@@ -110,16 +111,24 @@ class FeatureMatching:
             raise ValueError("features: give an extractor name, or several separated by commas")
         if matcher is not None and len(names) > 1:
             raise ValueError("a matcher can be named only for a single extractor, not for a cascade")
-        self.stages = [
-            (get_extractor(n, max_keypoints=max_keypoints), get_matcher(matcher or default_matcher(n), n))
-            for n in names
-        ]
+        # "auto" (None), "fp32" or "bf16": what the learned extractors and LightGlue compute in
+        self.precision = precision or "auto"
+        self._stage_names = [(n, matcher or default_matcher(n)) for n in names]  # ValueError: unknown names
+
+        def build(n: str, m: str):
+            ex = get_extractor(n, max_keypoints=max_keypoints, precision=precision)
+            return ex, get_matcher(m, n, precision=precision)
+
+        self._build = build
+        # Built when first run: a cascade's later stages cost start-up (ALIKED's LightGlue
+        # ~0.7 s) that pairs the first stage answers never need.
+        self.stages: list[tuple | None] = [build(*self._stage_names[0])] + [None] * (len(names) - 1)
         self.extractor, self.matcher = self.stages[0]
         self.input_size = int(input_size or max(_INPUT_SIZE.get(n, DEFAULT_INPUT_SIZE) for n in names))  # px
         self.solver = solver  # "poselib" or "opencv"
         self.threshold_px = float(threshold_px)  # inlier threshold, crop pixels
         self.seed = int(seed)  # RANSAC seed, so results are reproducible
-        files = tuple(dict.fromkeys(f for ex, m in self.stages for f in (*ex.sources, *m.sources)))
+        files = tuple(dict.fromkeys(f for n, m in self._stage_names for f in weight_files(n, m)))
         self.weights_name = "+".join(files) if files else None
         shas = [s for s in (sha256(f) for f in files) if s]
         self.sha256 = shas[0] if len(shas) == 1 else ("+".join(s[:16] for s in shas) or None)
@@ -131,6 +140,12 @@ class FeatureMatching:
     def clear_cache(self) -> None:
         """Forget the cached crop features (benchmarks time each pair from nothing)."""
         self._cache.clear()
+
+    def stage(self, i: int) -> tuple:
+        """The ``(extractor, matcher)`` of cascade stage ``i``, built on first use."""
+        if self.stages[i] is None:
+            self.stages[i] = self._build(*self._stage_names[i])
+        return self.stages[i]
 
     def _extract(self, extractor, crop: np.ndarray):
         digest = hashlib.blake2b(np.ascontiguousarray(crop).data, digest_size=16).digest()
@@ -163,7 +178,9 @@ class FeatureMatching:
     def estimate(self, ref_crop, query_crop, K_ref, K_query) -> tuple[RotationEstimate, tuple]:
         """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
         ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
-        runs = (self._stage(ex, m, ref_crop, query_crop, K_ref, K_query) for ex, m in self.stages)
+        runs = (
+            self._stage(*self.stage(i), ref_crop, query_crop, K_ref, K_query) for i in range(len(self.stages))
+        )
         sol, conf, self.last_stats, pts = cascade_pick(runs, lambda run: run[1])
         if sol is None:
             st = self.last_stats

@@ -1,0 +1,98 @@
+"""The local engine's worker processes: one estimator per process, one torch thread each.
+
+Why processes: a pair's work is many small operations (LighterGlue's attention
+over ~1,000 points, 512 px convolutions) that two torch threads in one process
+share poorly; two processes of one thread each keep both cores busy. Workers
+get the parent's :class:`~dvmcli.config.EstimatorConfig`, build their own
+estimator once, and return result records; the parent writes them, in input
+order, through the same :class:`~dvmcli.batch.ResultsWriter` as the one-process
+engine, so ``--resume`` keeps its guarantees.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable
+from dataclasses import asdict
+
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item
+from dvmcli.config import EstimatorConfig
+from dvmcli.errors import InputError
+
+__all__ = ["available_cores", "default_workers", "run_processes"]
+
+# Below this many pairs per worker, the workers' start-up (torch and the weights,
+# ~3 s each) costs more than a second process gains.
+MIN_PAIRS_PER_WORKER = 16
+
+_EST = None  # the worker process's estimator
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def default_workers(n_items: int, device: str = "cpu") -> int:
+    """Workers for ``n_items`` pairs: one per core (at most 4), fewer for short runs, one on a GPU."""
+    if device != "cpu":
+        return 1
+    return max(1, min(available_cores(), 4, n_items // MIN_PAIRS_PER_WORKER))
+
+
+def _init_worker(config: dict, threads: int) -> None:
+    global _EST
+    import torch
+
+    from dvmcli.api import Estimator
+
+    torch.set_num_threads(threads)
+    _EST = Estimator.from_pretrained(config=EstimatorConfig(**config))
+
+
+def _work(item: Item) -> dict:
+    return estimate_item(_EST, *item)
+
+
+def run_processes(
+    config: EstimatorConfig,
+    items: list[Item],
+    writer: ResultsWriter,
+    advance: Callable[[], None],
+    *,
+    workers: int = 2,
+    threads_per_worker: int = 1,
+) -> None:
+    """Estimate ``items`` in ``workers`` processes; results reach ``writer`` in input order.
+
+    Raises:
+        InputError: a worker could not start (its first line).
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    # spawn, not fork: a forked torch (OpenMP threads, open weights) is not safe to use.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_init_worker,
+        initargs=(asdict(config), threads_per_worker),
+    ) as pool:  # fmt: skip
+        # Unreadable and duplicate lines need no worker, but keep their place in the output.
+        futures = [None if isinstance(spec, InputError) else pool.submit(_work, (pid, spec))
+                   for pid, spec in items]  # fmt: skip
+        try:
+            for (pid, spec), fut in zip(items, futures, strict=True):
+                rec = estimate_item(None, pid, spec) if fut is None else fut.result()
+                writer.write(rec, repeat=isinstance(spec, DuplicateId))
+                advance()
+        except BrokenProcessPool as exc:
+            raise InputError(f"a batch worker process died ({exc}); rerun with --resume") from None
+        finally:
+            # On Ctrl-C or a dead worker, what is written stays; the rest is not started.
+            for f in futures:
+                if f is not None:
+                    f.cancel()
