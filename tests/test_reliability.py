@@ -29,6 +29,29 @@ def _many_pairs(tmp_path, n):
     return p
 
 
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat", "rb") as fh:
+                    stat = fh.read()
+            except OSError:
+                continue
+            if int(stat[stat.rindex(b")") + 2 :].split()[1]) == pid:
+                out.append(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            return fh.read().split(b") ")[-1][:1] != b"Z"
+    except OSError:
+        return False
+
+
 def test_sigkill_then_resume_gives_every_id_once(tmp_path):
     pairs = _many_pairs(tmp_path, 40)
     out = tmp_path / "out.jsonl"
@@ -43,8 +66,14 @@ def test_sigkill_then_resume_gives_every_id_once(tmp_path):
         if out.exists() and out.read_bytes().count(b"\n") >= target:
             break
         time.sleep(0.01)
+    workers = _children(proc.pid) if os.path.isdir("/proc") else []
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    # 40 pairs run in two worker processes here (dvmcli.batch.pool); they end with their parent.
+    end = time.time() + 10
+    while any(_alive(w) for w in workers) and time.time() < end:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "worker processes outlived their killed parent"
     data = out.read_bytes()
     assert data.count(b"\n") < 40, "the batch finished before it could be killed"
     # Simulate the worst case too: a torn, half-written last line.

@@ -44,9 +44,25 @@ def default_workers(n_items: int, device: str = "cpu") -> int:
     return max(1, min(available_cores(), 4, n_items // MIN_PAIRS_PER_WORKER))
 
 
-def _init_worker(config: dict, threads: int) -> None:
+def _exit_with_parent(parent: int, every_s: float = 0.5) -> None:
+    """End this worker once its parent is gone: a parent killed with SIGKILL cannot shut the
+    pool down, and its workers would otherwise live on, idle, holding their models."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="dvm-parent-watch").start()
+
+
+def _init_worker(config: dict, threads: int, parent: int) -> None:
     global _EST
     import torch
+
+    _exit_with_parent(parent)
 
     from dvmcli.api import Estimator
 
@@ -79,7 +95,7 @@ def run_processes(
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
         max_workers=workers, mp_context=ctx, initializer=_init_worker,
-        initargs=(asdict(config), threads_per_worker),
+        initargs=(asdict(config), threads_per_worker, os.getpid()),
     ) as pool:  # fmt: skip
         # Unreadable and duplicate lines need no worker, but keep their place in the output.
         futures = [None if isinstance(spec, InputError) else pool.submit(_work, (pid, spec))
