@@ -31,6 +31,11 @@ def _progress():
     )  # fmt: skip
 
 
+def _meta_option(*decls: str, help: str, **kw):
+    """An option shared by every estimating command, kept in the context (see _store_meta)."""
+    return click.option(*decls, default=None, expose_value=False, callback=_store_meta, help=help, **kw)
+
+
 def estimation_options(f):
     """Options shared by `estimate` and `batch`."""
     opts = [
@@ -42,20 +47,13 @@ def estimation_options(f):
             default=None,
             help="Detector backend: lite (the default without --bbox), foundation, full-image, given.",
         ),
-        click.option(
+        _meta_option(
             "--ranking",
             type=click.Choice(["both", "prompt", "reference"]),
-            default=None,
-            expose_value=False,
-            callback=_store_meta,
             help="Lite detector ranking (default both): prompt + objectness, reference features, or both.",
         ),
-        click.option(
-            "--detector-weights",
-            default=None,
-            expose_value=False,
-            callback=_store_meta,
-            help="Lite detector weights: path or bundled name (default detector-lite).",
+        _meta_option(
+            "--detector-weights", help="Lite detector weights: path or bundled name (default detector-lite)."
         ),
         click.option(
             "--detect-ref",
@@ -65,18 +63,12 @@ def estimation_options(f):
             callback=_store_meta,
             help="Without --ref-bbox, find the object in the reference too (from the prompt).",
         ),
-        click.option(
+        _meta_option(
             "--proposal-model",
-            default=None,
-            expose_value=False,
-            callback=_store_meta,
             help="Foundation detector: a local OWLv2 or GroundingDINO folder (transformers).",
         ),
-        click.option(
+        _meta_option(
             "--ranker-model",
-            default=None,
-            expose_value=False,
-            callback=_store_meta,
             help="Foundation detector: a local DINOv2 folder or facebookresearch .pth for re-ranking.",
         ),
         click.option(
@@ -91,21 +83,15 @@ def estimation_options(f):
             default=None,
             help="Feature extractor of matching backends (xfeat, aliked-n16, disk, sift, ...).",
         ),
-        click.option(
+        _meta_option(
             "--fallback",
             type=click.Choice(["identity", "network", "matches"]),
-            default=None,
-            expose_value=False,
-            callback=_store_meta,
             help="Fused backend, where the matcher is unsure: the identity (default), the voxel network, "
             "or the network with the matches that agree with it in 3-D.",
         ),
-        click.option(
+        _meta_option(
             "--precision",
             type=click.Choice(["auto", "fp32", "bf16"]),
-            default=None,
-            expose_value=False,
-            callback=_store_meta,
             help="Matching backends: what the learned features and LightGlue compute in; auto "
             "(default): bf16 where the CPU has it natively, else fp32.",
         ),
