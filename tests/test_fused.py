@@ -43,6 +43,14 @@ def test_fuse_falls_back_to_the_network_on_large_rotations_only():
     assert off.source == "identity"
 
 
+def test_fuse_asks_the_network_for_its_confidence_too():
+    cfg = FusionConfig(matcher_confidence=0.5, fallback="network", network_min_confidence=0.4)
+    sure = fuse(est(20, 0.1), est(150, 0.45), cfg)
+    assert sure.source == "dvmnet" and sure.confidence == pytest.approx(0.45 * cfg.network_confidence_scale)
+    unsure = fuse(est(20, 0.1), est(150, 0.35), cfg)
+    assert unsure.source == "identity" and "confidence 0.35 < 0.4" in unsure.warnings[0]
+
+
 def test_fuse_with_matches_needs_the_lifted_matches():
     cfg = FusionConfig(matcher_confidence=0.5, fallback="matches", network_confidence_scale=0.5)
     lifted = RotationEstimate(est(60, 0).delta_R, 0.6, (), "dvmnet+matches")

@@ -57,6 +57,7 @@ class FusionConfig:
     # near views of unseen objects and real photos (module docstring).
     fallback: str = "identity"
     network_min_angle_deg: float = 0.0  # the network answers only at or above this angle
+    network_min_confidence: float = 0.0  # ... and only at or above this (its own, unscaled) confidence
     network_confidence_scale: float = 0.5  # the network's confidence is scaled by this (it is coarse)
 
     def __post_init__(self) -> None:
@@ -78,6 +79,8 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
         why = "too few matches agree in 3-D with the voxel network"
     elif use_network and _network_angle_deg(network.delta_R) < cfg.network_min_angle_deg:
         why = "the network saw a small rotation"
+    elif use_network and network.confidence < cfg.network_min_confidence:
+        why = f"the network's confidence {network.confidence:.2f} < {cfg.network_min_confidence}"
     elif use_network:
         how = "the coarse voxel network"
         if cfg.fallback == "matches":
