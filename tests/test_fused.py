@@ -174,6 +174,8 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
     be = FeatureMatching(features="xfeat,aliked-n16")
     assert len(be.stages) == 2 and "aliked-lightglue" in be.weights_name
     assert be.stages[1] is None  # built when first needed
+    with pytest.raises(ValueError, match="valid names: auto, fp32, bf16"):
+        FeatureMatching(features="sift", precision="fp16")  # checked although SIFT ignores it
     calls = []
     second, second_matcher = be.stage(1)
 

@@ -17,8 +17,8 @@ class EstimatorConfig:
     # fused backend, where the matcher is not confident: "identity", "network" or "matches"
     # (dvmcli.rotation.fused.FALLBACKS); None: the backend's default (identity)
     fallback: str | None = None
-    # matching backends: "auto", "fp32" or "bf16" (dvmcli.features.PRECISIONS), what XFeat, ALIKED
-    # and LightGlue compute in; None: "auto", bfloat16 where the CPU has it natively
+    # matching backends: "auto", "fp32" or "bf16" (dvmcli.features.PRECISIONS), what XFeat and
+    # LightGlue compute in (ALIKED stays float32); None: "auto", bfloat16 where the CPU has it natively
     precision: str | None = None
     detector: str | None = None  # detector name; None: "given" with a box, else default_detector
     default_detector: str = "lite"  # detector used when no box and no --detector is given

@@ -101,7 +101,7 @@ class FeatureMatching:
         seed: int = 0,
         **_: object,
     ) -> None:
-        from dvmcli.features import default_matcher, get_extractor, get_matcher, weight_files
+        from dvmcli.features import compute_dtype, default_matcher, get_extractor, get_matcher, weight_files
         from dvmcli.features.sources import sha256
 
         # "a,b": a cascade; b runs only where a is not confident (CASCADE_STOP).
@@ -111,8 +111,9 @@ class FeatureMatching:
             raise ValueError("features: give an extractor name, or several separated by commas")
         if matcher is not None and len(names) > 1:
             raise ValueError("a matcher can be named only for a single extractor, not for a cascade")
-        # "auto" (None), "fp32" or "bf16": what the learned extractors and LightGlue compute in
-        self.precision = precision or "auto"
+        # "auto" (None), "fp32" or "bf16": what the learned extractors and LightGlue compute in.
+        # Checked here, since SIFT and mutual NN ignore it (ValueError: unknown names).
+        compute_dtype(precision)
         self._stage_names = [(n, matcher or default_matcher(n)) for n in names]  # ValueError: unknown names
 
         def build(n: str, m: str):
