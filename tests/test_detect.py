@@ -285,7 +285,7 @@ def test_scene_pairs_are_consistent(scenes):
 
 def test_lite_finds_unseen_objects_in_clutter(scenes, lite):
     """The bundled weights on fresh test-split scenes (unseen objects): the reference re-ranking
-    finds more targets than the prompt ranking alone (300 pairs, README: 0.60 vs 0.25)."""
+    finds more targets than the prompt ranking alone (300 pairs, README: 0.83 vs 0.34)."""
     hits = {"both": [], "prompt": []}
     for p in _pairs(scenes):
         q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
@@ -375,6 +375,11 @@ def test_estimate_without_a_box_detects_and_reports_both_scores(tmp_path):
             ["--ranking", "prompt", "--detector", "full-image"],
             "not apply to the 'full-image' detector (only to: foundation, lite)",
         ),
+        (["--second-stage", "-1"], "Invalid value for '--second-stage'"),
+        (
+            ["--second-stage", "2", "--detector", "foundation"],
+            "not apply to the 'foundation' detector (only to: lite)",
+        ),
         (["--detector-weights", "missing.safetensors"], "not found"),
         (["--detector-weights", "dvmnet-lite-wip"], "not lite-detector weights"),
     ],
@@ -400,14 +405,15 @@ def test_eval_compares_detected_and_given_boxes(scenes, tmp_path):
 def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
     out = tmp_path / "det.safetensors"
     args = ["--steps", "5", "--batch", "4", "--rank-pairs", "6", "--app-steps", "5", "--app-pairs", "6",
-            "--target-steps", "5", "--target-pairs", "6"]  # fmt: skip
+            "--target-steps", "5", "--target-pairs", "6", "--refine-steps", "5",
+            "--refine-pairs", "6"]  # fmt: skip
     r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(out), *args])
     assert r.exit_code == 0, r.output
     det = LiteDetector(weights=str(out))
     assert det.weights_name == "det.safetensors" and len(det.sha256) == 64
     assert "both.w1" in det.ranker or "both.w" in det.ranker  # listwise unless no proposal hit
     assert det.appearance is not None and det.similarity_index == RANK_FEATURES.index("appearance")
-    assert det.target is not None
+    assert det.target is not None and det.refiner is not None and set(det.fusion) == {"w", "b"}
     p = _pairs(scenes)[0]
     q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
     ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
@@ -423,7 +429,8 @@ def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
 
     a, b = load_file(out), load_file(again)
     assert any(k.startswith("tgt.") for k in a)
-    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("rank."))
+    assert any(k.startswith("refine.") for k in b)  # the refinement head kept from --init
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith(("rank.", "fuse.")))
     r = CliRunner().invoke(cli, ["train-detector", str(tmp_path), "-o", str(out)])
     assert r.exit_code == 2 and "not a `dvm synth --scenes` folder" in r.output
 

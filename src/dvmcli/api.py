@@ -119,11 +119,11 @@ def _image(x: ImageLike, what: str) -> tuple[np.ndarray, str]:
 
 # Which detector takes which option, and the flag that sets it (an option a detector ignores is an error).
 DETECTOR_OPTIONS = {
-    "lite": frozenset({"ranking", "weights"}),
+    "lite": frozenset({"ranking", "weights", "second_stage"}),
     "foundation": frozenset({"ranking", "proposals", "ranker"}),
 }
 OPTION_FLAGS = {"ranking": "--ranking", "weights": "--detector-weights", "proposals": "--proposal-model",
-                "ranker": "--ranker-model"}  # fmt: skip
+                "ranker": "--ranker-model", "second_stage": "--second-stage"}  # fmt: skip
 
 
 class Estimator:
@@ -169,7 +169,8 @@ class Estimator:
         if name not in self._detectors:
             c = self.config
             given = {"ranking": c.detector_ranking, "weights": c.detector_weights,
-                     "proposals": c.proposal_model, "ranker": c.ranker_model}  # fmt: skip
+                     "proposals": c.proposal_model, "ranker": c.ranker_model,
+                     "second_stage": c.detector_second_stage}  # fmt: skip
             given = {k: v for k, v in given.items() if v is not None}
             if name != (c.detector or c.default_detector):
                 given = {}  # the options belong to the detector the user chose

@@ -55,6 +55,12 @@ def estimation_options(f):
         _meta_option(
             "--detector-weights", help="Lite detector weights: path or bundled name (default detector-lite)."
         ),
+        _meta_option(
+            "--second-stage",
+            type=click.IntRange(0),
+            help="Lite detector: its best proposals that the second stage refines on a zoomed crop "
+            "and re-ranks (default 1; 0: off).",
+        ),
         click.option(
             "--detect-ref",
             is_flag=True,
@@ -122,6 +128,7 @@ def _estimator(weights, detector, rotation, device, no_timings=False, features=N
         features=features, fallback=meta.get("dvm.fallback"), precision=meta.get("dvm.precision"),
         detector_ranking=meta.get("dvm.ranking"),
         detector_weights=meta.get("dvm.detector_weights"), proposal_model=meta.get("dvm.proposal_model"),
+        detector_second_stage=meta.get("dvm.second_stage"),
         ranker_model=meta.get("dvm.ranker_model"),
         ref_detection="auto" if meta.get("dvm.detect_ref") else "never",
     )  # fmt: skip
@@ -745,6 +752,10 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
               help="Scene pairs the target head learns from.")  # fmt: skip
 @click.option("--rank-hidden", type=click.IntRange(0), default=16, show_default=True,
               help="Hidden units of the listwise rankers; 0: logistic regressions.")  # fmt: skip
+@click.option("--refine-steps", type=click.IntRange(0), default=0, show_default=True,
+              help="Refinement-head steps (the second stage); 0 keeps --init's, if any.")  # fmt: skip
+@click.option("--refine-pairs", type=click.IntRange(1), default=8000, show_default=True,
+              help="Scene pairs after the rank pairs that the refinement head learns from.")  # fmt: skip
 @click.option("--init", default=None, help="Start from these lite-detector weights (path or bundled name).")
 @click.option("--cache", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Cache file of the head's inputs: read if it exists, else written.")  # fmt: skip
@@ -752,8 +763,10 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
 @click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
               help="torch threads; 0: default.")  # fmt: skip
 def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs,
-                   target_steps, target_pairs, rank_hidden, init, cache, seed, threads) -> None:  # fmt: skip
-    """Train the lite detector (proposal, appearance and target heads, rankers) on `dvm synth --scenes`."""
+                   target_steps, target_pairs, rank_hidden, refine_steps, refine_pairs, init, cache, seed,
+                   threads) -> None:  # fmt: skip
+    """Train the lite detector (proposal, appearance, target and refinement heads, rankers) on
+    `dvm synth --scenes`."""
     import torch
 
     from dvmcli.train.detector import train_lite_detector
@@ -773,7 +786,8 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
         try:
             summary = train_lite_detector(list(scenes), output, steps, batch, lr, time_budget, rank_pairs,
                                           seed, init, cache, app_steps, app_pairs, target_steps,
-                                          target_pairs, rank_hidden, tick)  # fmt: skip
+                                          target_pairs, rank_hidden, refine_steps, refine_pairs,
+                                          tick)  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
     _console().print(json.dumps(summary, indent=1))

@@ -24,6 +24,9 @@ class EstimatorConfig:
     default_detector: str = "lite"  # detector used when no box and no --detector is given
     detector_ranking: str | None = None  # lite detector: "both", "prompt" or "reference"; None: its default
     detector_weights: str | None = None  # lite detector weights path or bundled name; None: bundled default
+    # lite detector: how many of its best proposals the second stage refines and re-ranks (0: off);
+    # None: its default (dvmcli.detect.lite.LiteConfig.second_stage)
+    detector_second_stage: int | None = None
     proposal_model: str | None = None  # foundation detector: local OWLv2 / GroundingDINO folder
     ranker_model: str | None = None  # foundation detector: local DINOv2 folder or facebookresearch file
     # "never": a reference without a box is an object-centred crop (the contract's default);

@@ -84,6 +84,12 @@ class LiteConfig:
     min_peak: float = 0.02  # heatmap peaks below this are no proposal
     nms_iou: float = 0.6  # proposals overlapping a better one more than this are dropped
     refine: bool = True  # also propose each box's foreground extent (see LiteDetector._refined)
+    # The second stage (dvmcli.detect.refine): the first stage's best proposals re-examined on a
+    # zoomed crop, their boxes corrected, their scores fused (and, for more than one, re-ranked).
+    # 0: off. It needs a reference, a refinement head in the weights, and a ranking that reads the
+    # reference ("both" or "reference"). 1: re-ranking the best 3 or 6 found no more targets.
+    second_stage: int = 1
+    second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
     target_proposals: int = 6  # the target head's best peaks added as proposals (0: none; needs a reference)
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is
     # used too unless a proposal's appearance cosine beats the whole query's by this much (None: never).
@@ -101,6 +107,11 @@ class LiteConfig:
             raise ValueError(f"unknown ranking {self.ranking!r}; valid: {', '.join(sorted(RANKINGS))}")
         if self.working_size < 64:
             raise ValueError(f"working_size must be at least 64, got {self.working_size}")
+        if self.second_stage < 0 or self.second_stage_passes < 1:
+            raise ValueError(
+                f"second_stage must be >= 0 and second_stage_passes >= 1, got {self.second_stage}, "
+                f"{self.second_stage_passes}"
+            )
 
 
 class ProposalHead(nn.Module):
@@ -347,10 +358,12 @@ class LiteDetector:
     def __init__(self, config: LiteConfig | None = None, head: ProposalHead | None = None,
                  ranker: dict[str, torch.Tensor] | None = None, pretrained: bool = True,
                  appearance: AppearanceHead | None = None, target: TargetHead | None = None,
+                 refiner=None, fusion: dict[str, torch.Tensor] | None = None,
                  **overrides) -> None:  # fmt: skip
         """``overrides`` replace fields of ``config`` (``ranking="prompt"``, ``weights=PATH``)."""
         from dataclasses import replace
 
+        from dvmcli.detect.refine import refine_parts
         from dvmcli.features import get_extractor
         from dvmcli.weights import load_state_dict, resolve_weights
 
@@ -359,11 +372,14 @@ class LiteDetector:
         self.head = head or ProposalHead()
         self.appearance: AppearanceHead | None = appearance
         self.target: TargetHead | None = target
+        self.refiner = refiner  # the second stage's RefineHead, or None
+        self.fusion: dict[str, torch.Tensor] = dict(fusion or {})
         self.weights_name, self.sha256 = "random", ""
         if head is None and pretrained:
             rw = resolve_weights(self.config.weights)
             state = load_state_dict(rw.path)
             head_state, self.appearance, self.target, ranker = detector_parts(state)
+            self.refiner, self.fusion = refine_parts(state)
             try:
                 self.head.load_state_dict(head_state, strict=True)
             except RuntimeError as exc:
@@ -371,7 +387,7 @@ class LiteDetector:
                 raise WeightsError(f"{rw.path}: not lite-detector weights ({first})") from None
             self.weights_name, self.sha256 = rw.name, rw.sha256
         self.head.eval()
-        for part in (self.appearance, self.target):
+        for part in (self.appearance, self.target, self.refiner):
             if part is not None:
                 part.eval()
         # Ranking: per ranking name, weights over RANK_FEATURES (0 where unused) and a bias.
@@ -395,6 +411,7 @@ class LiteDetector:
         return RANK_FEATURES.index("appearance" if self.appearance is not None else "similarity")
 
     # ------------------------------------------------------------------ reference
+    @torch.no_grad()
     def reference_features(self, image: np.ndarray, box=None) -> _Reference:
         """Averaged descriptors, foreground cells and colour histogram of the reference, at REF_SIZES."""
         from dvmcli.crop import crop_square
@@ -610,6 +627,29 @@ class LiteDetector:
             return boxes, obj
         return np.concatenate([boxes, np.asarray(extra_b)]), np.concatenate([obj, np.asarray(extra_s)])
 
+    def second_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
+                     p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, ...]:  # fmt: skip
+        """The refinement head on the best ``LiteConfig.second_stage`` proposals (image px).
+
+        Returns the boxes with those refined, their probabilities (fused, :func:`dvmcli.detect.refine.fuse`,
+        for the refined ones) and the new order: the refined ones first, by fused probability, then
+        the rest as before. Unchanged where the stage is off or the weights have no refinement head.
+        """
+        from dvmcli.detect.refine import fuse, refine
+
+        k = self.config.second_stage
+        if not k or self.refiner is None or self.target is None or self.appearance is None or not len(order):
+            return boxes, p, order
+        ref = self.reference_features(reference, reference_box)
+        if ref.embedding is None:
+            return boxes, p, order
+        top = order[:k]
+        refined, p_on = refine(self, self.refiner, image, boxes[top], ref, self.config.second_stage_passes)
+        boxes, p = boxes.copy(), p.copy()
+        boxes[top] = refined
+        p[top] = fuse(self.fusion, p[top], p_on)
+        return boxes, p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
+
     def _colour_proposals(self, work, out, like, boxes, obj):
         n, _, stats, _ = cv2.connectedComponentsWithStats((like > 0.5).astype(np.uint8), connectivity=8)
         heat = torch.sigmoid(out[0]).numpy()
@@ -647,15 +687,19 @@ class LiteDetector:
             return Detection((0.0, 0.0, float(w), float(h)), 0.0, None, "full-image", (), tuple(warnings))
         p = self.rank(feats, ranking)
         order = np.argsort(-p, kind="stable")
-        props = [
-            {"xyxy": [float(v) for v in boxes[i]], "score": float(p[i]),
-             "similarity": float(feats[i, self.similarity_index]) if reference is not None else None}
-            for i in order[: self.config.keep]
-        ]  # fmt: skip
-        self.last_proposals = props
+
+        def ranked() -> tuple[dict, ...]:
+            return tuple(
+                {"xyxy": [float(v) for v in boxes[i]], "score": float(p[i]),
+                 "similarity": float(feats[i, self.similarity_index]) if reference is not None else None}
+                for i in order[: self.config.keep]
+            )  # fmt: skip
+
         best = order[0]
         whole, margin = self.whole_image_features, self.config.whole_image_margin
         if margin is not None and whole is not None and reference_box is None:
+            # Decided on the first stage's scores, which the rule was tuned on: the fused scores run
+            # higher, and with them the rule let six fox queries be cut to parts of the scene.
             k = self.similarity_index
             unsure = p[best] < self.config.whole_image_min_score
             if feats[best, k] < whole[k] + margin or unsure:
@@ -667,15 +711,22 @@ class LiteDetector:
                 )
                 warnings.append(f"the reference is used whole and {why}: the whole query was used")
                 full = (0.0, 0.0, float(w), float(h))
-                sim = float(whole[k])
-                return Detection(full, float(p[best]), sim, "full-image", tuple(props), tuple(warnings))
+                self.last_proposals = list(ranked())
+                return Detection(
+                    full, float(p[best]), float(whole[k]), "full-image", ranked(), tuple(warnings)
+                )
+        if reference is not None and ranking != "prompt":
+            boxes, p, order = self.second_stage(image, reference, reference_box, boxes, p, order)
+            best = order[0]
+        props = ranked()
+        self.last_proposals = list(props)
         if p[best] < self.config.min_score:
             warnings.append(
                 f"no confident detection (best score {p[best]:.2f} < {self.config.min_score}): "
                 "the whole image was used"
             )
             return Detection((0.0, 0.0, float(w), float(h)), float(p[best]), None, "full-image",
-                             tuple(props), tuple(warnings))  # fmt: skip
+                             props, tuple(warnings))  # fmt: skip
         sim = float(feats[best, self.similarity_index]) if reference is not None else None
         xyxy = tuple(float(v) for v in boxes[best])
-        return Detection(xyxy, float(p[best]), sim, "detector", tuple(props), tuple(warnings))
+        return Detection(xyxy, float(p[best]), sim, "detector", props, tuple(warnings))

@@ -44,7 +44,8 @@ from dvmcli.eval.metrics import box_iou
 
 __all__ = [
     "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_listwise", "fit_rankers",
-    "head_loss", "target_pairs", "train_head", "train_lite_detector", "train_target_head",
+    "head_loss", "target_pairs", "train_head", "train_lite_detector", "train_target_head", "refine_items",
+    "train_refine_head", "collect_fusion_data", "fit_fusion",
 ]  # fmt: skip
 
 
@@ -214,8 +215,8 @@ def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed:
 
 
 def _fit_head(head, opt, sched, steps: int, draw, evaluate, score, log: dict, progress=None,
-              time_budget_s: float | None = None) -> dict:  # fmt: skip
-    """The loop the proposal and target heads share: :func:`head_loss` on ``draw()`` batches
+              time_budget_s: float | None = None, loss_fn=head_loss) -> dict:  # fmt: skip
+    """The loop the heads share: ``loss_fn`` (:func:`head_loss`) on ``draw()`` batches
     (``(inputs, targets)``), an ``evaluate()`` record every 500 steps and at the end, and the
     weights of the record with the lowest ``score(record)`` kept. Returns ``log``, filled."""
     t0 = time.perf_counter()
@@ -223,7 +224,7 @@ def _fit_head(head, opt, sched, steps: int, draw, evaluate, score, log: dict, pr
     done, best = 0, None
     for step in range(steps):
         x, targets = draw()
-        loss, parts = head_loss(head(x), targets)
+        loss, parts = loss_fn(head(x), targets)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -370,8 +371,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                         lr: float = 2e-3, time_budget_s: float | None = None, rank_pairs: int = 1500,
                         seed: int = 0, init: str | None = None, cache: Path | None = None,
                         app_steps: int = 1500, app_pairs: int = 4000, target_steps: int = 3000,
-                        target_pairs_n: int = 8000, rank_hidden: int = 16,
-                        progress=None) -> dict:  # fmt: skip
+                        target_pairs_n: int = 8000, rank_hidden: int = 16, refine_steps: int = 0,
+                        refine_pairs: int = 8000, progress=None) -> dict:  # fmt: skip
     """The lite detector's four parts on `dvm synth --scenes` folders, into one safetensors file.
 
     1. The proposal head: ``steps`` steps (0: the head of ``init``).
@@ -381,13 +382,17 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
        (0: the one of ``init``, if any); it reads the appearance head.
     4. The rankers, always refitted, on ``rank_pairs`` scene pairs: listwise networks with
        ``rank_hidden`` hidden units (0: logistic regressions).
+    5. The second stage's refinement head: ``refine_steps`` steps on the ``refine_pairs`` scene
+       pairs that follow the rank pairs (0: the one of ``init``, if any); then, where there is
+       one, the fusion of the two stages' scores, refitted on the rank pairs.
 
     ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write.
     ``progress(stage, done, total)`` with stage in "cache", "head", "appearance pairs",
-    "appearance", "target pairs", "target", "rank".
+    "appearance", "target pairs", "target", "rank", "refine pairs", "refine", "fusion".
     """
     from safetensors.torch import save_file
 
+    from dvmcli.detect.refine import refine_parts
     from dvmcli.weights import load_state_dict, resolve_weights
 
     if not folders:
@@ -398,9 +403,11 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     if init is None and (steps == 0 or app_steps == 0):
         raise ValueError("steps=0 or app_steps=0 keeps a part of an existing detector: give init")
     t0 = time.perf_counter()
-    head, app, tgt = ProposalHead(), None, None
+    head, app, tgt, refiner = ProposalHead(), None, None, None
     if init is not None:
-        head_state, app, tgt, _ = detector_parts(load_state_dict(resolve_weights(init).path))
+        init_state = load_state_dict(resolve_weights(init).path)
+        head_state, app, tgt, _ = detector_parts(init_state)
+        refiner, _ = refine_parts(init_state)
         head.load_state_dict(head_state)
     log: dict = {"steps": 0}
     app_log: dict = {"steps": 0}
@@ -457,12 +464,49 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
         ious.append(iou)
     X, y = np.concatenate(Xs), np.concatenate(ys)
     rankers = fit_rankers(X, y, np.concatenate(gs), np.concatenate(ious), hidden=rank_hidden, seed=seed)
+    ref_log: dict = {"steps": 0}
+    fusion: dict = {}
+    if refine_steps > 0:
+        if app is None or tgt is None:
+            raise ValueError(
+                "the refinement head reads the appearance and target heads: train them or --init them"
+            )
+        det = LiteDetector(head=head, appearance=app, target=tgt, ranker=rankers)
+        parts, offset = [], 0
+        for f in folders:
+            try:
+                it = refine_items(det, Path(f), max(1, refine_pairs // len(folders)), seed, start=per,
+                                  progress=tick("refine pairs"))  # fmt: skip
+            except ValueError:
+                continue  # every pair of this folder went to the rankers
+            it["group"] = it["group"] + offset
+            offset = int(it["group"].max()) + 1
+            parts.append(it)
+        if not parts:
+            raise ValueError(
+                f"no scene pairs left after the {per} rank pairs per folder for the refinement head"
+            )
+        items = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        refiner, ref_log = train_refine_head(items, refine_steps, seed=seed, progress=tick("refine"),
+                                             time_budget_s=time_budget_s)  # fmt: skip
+        del items, parts
+    if refiner is not None:
+        det = LiteDetector(head=head, appearance=app, target=tgt, ranker=rankers, refiner=refiner)
+        Xf, yf = [], []
+        for f in folders:
+            xf, lab, _ = collect_fusion_data(det, Path(f), per, tick("fusion"))
+            Xf.append(xf)
+            yf.append(lab)
+        fusion = fit_fusion(np.concatenate(Xf), np.concatenate(yf))
     state = {"head." + k: v.detach().contiguous() for k, v in head.state_dict().items()}
     if app is not None:
         state.update({"app." + k: v.detach().contiguous() for k, v in app.state_dict().items()})
     if tgt is not None:
         state.update({"tgt." + k: v.detach().contiguous() for k, v in tgt.state_dict().items()})
     state.update({"rank." + k: v for k, v in rankers.items()})
+    if refiner is not None:
+        state.update({"refine." + k: v.detach().contiguous() for k, v in refiner.state_dict().items()})
+        state.update({"fuse." + k: v for k, v in fusion.items()})
     summary = {
         "model": "lite-detector", "folders": [str(f) for f in folders], "init": init,
         "head_steps": log.get("steps", 0), "head_best_step": log.get("best_step"),
@@ -471,6 +515,9 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
         "target_steps": tgt_log.get("steps", 0), "target_best_step": tgt_log.get("best_step"),
         "target_val_peak_hit": max((v["peak_hit"] for v in tgt_log.get("val", [])), default=None),
         "rank_proposals": int(len(y)), "rank_positives": int(y.sum()),
+        "refine_steps": ref_log.get("steps", 0), "refine_best_step": ref_log.get("best_step"),
+        "refine_val": next((v for v in ref_log.get("val", []) if v["step"] == ref_log.get("best_step")),
+                           None),
         "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     out = Path(out)
@@ -739,3 +786,176 @@ def train_target_head(det: LiteDetector, items: list[dict], inputs: torch.Tensor
     _fit_head(head, opt, sched, steps, draw, evaluate, missed, log, progress, time_budget_s)
     log["pairs"] = {"train": len(tr), "val": len(val)}
     return head, log
+
+
+def _jitter(rng: np.random.Generator, box, n: int, shift: float = 0.2, scale: float = 0.3) -> np.ndarray:
+    """``n`` boxes around ``box``: centre moved by N(0, shift) box sides, each side's length scaled
+    by exp(N(0, scale)) on top of a common exp(N(0, scale / 2)): ``(n, 4)``."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    w, h = x1 - x0, y1 - y0
+    cx = (x0 + x1) / 2 + rng.normal(0, shift, n) * w
+    cy = (y0 + y1) / 2 + rng.normal(0, shift, n) * h
+    common = rng.normal(0, scale / 2, n)
+    bw = w * np.exp(common + rng.normal(0, scale, n))
+    bh = h * np.exp(common + rng.normal(0, scale, n))
+    return np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], 1)
+
+
+def refine_items(det: LiteDetector, folder: Path, limit: int | None = None, seed: int = 0, top: int = 3,
+                 jitters: int = 2, on_iou: float = 0.25, start: int = 0, shift: float = 0.2,
+                 scale: float = 0.3, progress=None) -> dict:  # fmt: skip
+    """Training items of the refinement head from one folder's scene pairs.
+
+    The pairs ``start`` to ``start + limit``. Per pair, the candidates are the detector's ``top``
+    best proposals (its real errors; ``top=0``: none, and the detector's first stage is not run),
+    ``jitters`` boxes around the target (:func:`_jitter` with ``shift`` and ``scale``) and one
+    around another target of the scene (a negative). Returns ``x``
+    ``(N, REFINE_IN_CHANNELS, 16, 16)`` half floats, ``deltas`` ``(N, 4)`` to the target's box,
+    ``on`` ``(N,)`` (IoU >= ``on_iou``), ``iou`` ``(N,)`` and ``group`` ``(N,)`` (the pair's index).
+    """
+    from dvmcli.detect.refine import box_deltas, refine_inputs
+
+    folder = Path(folder)
+    rng = np.random.default_rng(seed)
+    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    by_scene: dict[str, list] = {}
+    for r in rows:
+        by_scene.setdefault(r["id"].rsplit("-t", 1)[0], []).append(r["bbox"])
+    rows = rows[start : start + limit] if limit else rows[start:]
+    xs, deltas, on, ious, groups = [], [], [], [], []
+    for n, r in enumerate(rows):
+        q = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
+        ref_img = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        cands = []
+        if top > 0:
+            boxes, feats, _ = det.proposals(q, r.get("prompt"), ref_img, r.get("ref_bbox"))
+            if len(boxes):
+                cands.append(boxes[np.argsort(-det.rank(feats), kind="stable")[:top]].reshape(-1, 4))
+        ref = det.reference_features(ref_img, r.get("ref_bbox"))
+        gt = np.asarray(r["bbox"], np.float64)
+        cands.append(_jitter(rng, gt, jitters, shift, scale))
+        others = [b for b in by_scene[r["id"].rsplit("-t", 1)[0]] if box_iou(b, gt) < 0.1]
+        if others:
+            cands.append(_jitter(rng, others[rng.integers(len(others))], 1))
+        c = np.concatenate(cands)
+        h, w = q.shape[:2]
+        c[:, [0, 2]] = c[:, [0, 2]].clip(0, w)
+        c[:, [1, 3]] = c[:, [1, 3]].clip(0, h)
+        c = c[(c[:, 2] - c[:, 0] >= 2) & (c[:, 3] - c[:, 1] >= 2)]
+        if not len(c):
+            continue
+        x, windows = refine_inputs(det, q, c, ref)
+        iou = np.array([box_iou(b, gt) for b in c])
+        xs.append(x.half())
+        deltas.append(torch.from_numpy(box_deltas(c, np.repeat(gt[None], len(c), 0), windows)).float())
+        on.append(torch.from_numpy((iou >= on_iou).astype(np.float32)))
+        ious.append(torch.from_numpy(iou).float())
+        groups.append(torch.full((len(c),), n))
+        if progress:
+            progress(n + 1, len(rows))
+    if not xs:
+        raise ValueError(f"{folder}: no scene pair from {start} on to train the refinement head on")
+    return {"x": torch.cat(xs), "deltas": torch.cat(deltas), "on": torch.cat(on), "iou": torch.cat(ious),
+            "group": torch.cat(groups)}  # fmt: skip
+
+
+def train_refine_head(items: dict, steps: int, batch: int = 64, lr: float = 1e-3, seed: int = 0,
+                      val_share: float = 0.05, progress=None, time_budget_s: float | None = None,
+                      init=None, reg_iou: float = 0.1):  # fmt: skip
+    """Fit a :class:`~dvmcli.detect.refine.RefineHead` on :func:`refine_items` items.
+
+    The box offsets are learned on candidates at IoU >= ``reg_iou`` with the target (a box on
+    a part of it too), the on-target logit on all of them (labels ``items["on"]``).
+
+    Held out: ``val_share`` of the pairs (all their candidates). Each evaluation records the
+    losses, the share of on-target candidates at IoU >= 0.5 before and after refinement, their
+    mean IoU after, and the on-target classifier's accuracy; the one with the most
+    on-target candidates at IoU >= 0.5 after refinement is kept.
+    """
+    from dvmcli.detect.refine import RefineHead, apply_deltas, refine_loss
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    head = init or RefineHead()
+    groups = items["group"].numpy()
+    ids = np.unique(groups)
+    held = rng.choice(ids, max(1, int(len(ids) * val_share)), replace=False)
+    is_val = np.isin(groups, held)
+    val, tr = np.nonzero(is_val)[0], np.nonzero(~is_val)[0]
+    X, D, ON, IOU = items["x"], items["deltas"], items["on"], items["iou"]
+    REG = IOU >= reg_iou
+    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    log: dict = {"train": [], "val": []}
+
+    def evaluate() -> dict:
+        head.eval()
+        ys = []
+        with torch.no_grad():
+            for a in range(0, len(val), 256):
+                ys.append(head(X[val[a : a + 256]].float()))
+        head.train()
+        y = torch.cat(ys)
+        _, parts = refine_loss(y, D[val], ON[val], REG[val])
+        on = ON[val].numpy() > 0.5
+        # IoU after: the refined box against the target, both in crop sides around the candidate
+        # (the candidate at the origin, the target at its offsets): IoU does not depend on the frame.
+        cand = np.zeros((int(on.sum()), 4))
+        side = np.ones((len(cand), 3))
+        pred = apply_deltas(cand, y[on, :4].double().numpy(), side)
+        true = apply_deltas(cand, D[val][on].double().numpy(), side)
+        after = np.array([box_iou(a, b) for a, b in zip(pred, true, strict=True)])
+        before = IOU[val].numpy()[on]
+        acc = float(((y[:, 4] > 0).numpy() == on).mean())
+        return {**parts, "hit_before": float((before >= 0.5).mean()),
+                "hit_after": float((after >= 0.5).mean()), "iou_after": float(after.mean()),
+                "cls_acc": acc}  # fmt: skip
+
+    def draw():
+        idx = torch.from_numpy(rng.choice(tr, min(batch, len(tr)), replace=False))
+        return X[idx].float(), (D[idx], ON[idx], REG[idx])
+
+    def missed(rec):
+        return -rec["hit_after"]
+
+    _fit_head(head, opt, sched, steps, draw, evaluate, missed, log, progress, time_budget_s,
+              loss_fn=lambda y, t: refine_loss(y, *t))  # fmt: skip
+    log["pairs"] = {"train": int(len(ids) - len(held)), "val": int(len(held))}
+    return head, log
+
+
+def collect_fusion_data(det: LiteDetector, folder: Path, limit: int | None = None, progress=None):
+    """The second stage's candidates on a folder's scene pairs: ``(N, 2)``
+    :func:`~dvmcli.detect.refine.fuse_inputs`, ``(N,)`` labels (the refined box at IoU >= 0.5
+    with the target) and ``(N,)`` pair indices. ``det`` needs a refinement head."""
+    from dvmcli.detect.refine import fuse_inputs, refine
+
+    if det.refiner is None:
+        raise ValueError("the detector has no refinement head: nothing to fuse")
+    folder = Path(folder)
+    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = rows[:limit] if limit else rows
+    X, y, g = [], [], []
+    for n, r in enumerate(rows):
+        q = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
+        ref_img = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        boxes, feats, _ = det.proposals(q, r.get("prompt"), ref_img, r.get("ref_bbox"))
+        if len(boxes):
+            p = det.rank(feats)
+            top = np.argsort(-p, kind="stable")[: max(det.config.second_stage, 1)]
+            ref = det.reference_features(ref_img, r.get("ref_bbox"))
+            refined, p_on = refine(det, det.refiner, q, boxes[top], ref, det.config.second_stage_passes)
+            X.append(fuse_inputs(p[top], p_on))
+            y.append(np.array([box_iou(b, r["bbox"]) >= 0.5 for b in refined], np.float64))
+            g.append(np.full(len(top), n))
+        if progress:
+            progress(n + 1, len(rows))
+    if not X:
+        raise ValueError(f"{folder}: no proposals on any scene pair")
+    return np.concatenate(X), np.concatenate(y), np.concatenate(g)
+
+
+def fit_fusion(X: np.ndarray, y: np.ndarray) -> dict[str, torch.Tensor]:
+    """The second stage's score fusion (:func:`~dvmcli.detect.refine.fuse`): a logistic regression."""
+    w, b = fit_logistic(X, y)
+    return {"w": torch.tensor(w, dtype=torch.float32), "b": torch.tensor(b, dtype=torch.float32)}

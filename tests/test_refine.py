@@ -1,0 +1,194 @@
+"""The lite detector's second stage: box offsets, the zoomed inputs, the head's training, the fusion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from dvmcli.detect.lite import AppearanceHead, LiteConfig, LiteDetector, ProposalHead, TargetHead
+from dvmcli.detect.refine import (
+    REFINE_CONTEXT,
+    REFINE_IN_CHANNELS,
+    REFINE_SIZE,
+    RefineHead,
+    apply_deltas,
+    box_deltas,
+    crop_windows,
+    fuse,
+    fuse_inputs,
+    refine_inputs,
+    refine_loss,
+    refine_parts,
+)
+from dvmcli.eval.metrics import box_iou
+from dvmcli.train.detector import fit_fusion, train_refine_head
+
+G = REFINE_SIZE // 8  # cells per crop side
+
+
+def test_crop_windows_are_squares_around_the_box(rng):
+    boxes = np.array([[10.0, 20.0, 50.0, 40.0], [0.0, 0.0, 8.0, 30.0]])
+    w = crop_windows(boxes)
+    np.testing.assert_allclose(w[:, 2], [40 * REFINE_CONTEXT, 30 * REFINE_CONTEXT])
+    np.testing.assert_allclose(w[:, :2] + w[:, 2:] / 2, [[30, 30], [4, 15]])  # centred on the box
+    assert crop_windows(np.array([[5.0, 5.0, 5.0, 5.0]]))[0, 2] == REFINE_CONTEXT  # degenerate: 1 px
+
+
+def test_deltas_invert(rng):
+    boxes = rng.uniform(0, 100, (6, 4))
+    boxes[:, 2:] = boxes[:, :2] + rng.uniform(5, 40, (6, 2))
+    targets = boxes + rng.normal(0, 3, (6, 4))
+    w = crop_windows(boxes)
+    d = box_deltas(boxes, targets, w)
+    np.testing.assert_allclose(apply_deltas(boxes, d, w), targets, atol=1e-9)
+    # Offsets are in crop sides: the same relative move at twice the size gives the same offsets.
+    np.testing.assert_allclose(box_deltas(2 * boxes, 2 * targets, crop_windows(2 * boxes)), d, atol=1e-12)
+    squashed = apply_deltas(boxes, np.tile([0, 0, -10.0, -10.0], (6, 1)), w)
+    assert np.all(squashed[:, 2:] - squashed[:, :2] >= 1.0 - 1e-9)  # never an empty box
+
+
+@pytest.fixture(scope="module")
+def tiny_det():
+    torch.manual_seed(0)
+    return LiteDetector(head=ProposalHead(width=16), appearance=AppearanceHead(), target=TargetHead(width=16),
+                        pretrained=False, min_score=0.0)  # fmt: skip
+
+
+def _scene(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 60, (96, 128, 3)).astype(np.uint8)
+    img[30:60, 40:80] = (220, 40, 40)
+    ref = np.zeros((64, 64, 3), np.uint8)
+    ref[16:48, 12:52] = (220, 40, 40)
+    return img, ref, (12.0, 16.0, 52.0, 48.0)
+
+
+def test_refine_inputs_draw_the_candidate_and_the_references_colour(tiny_det):
+    img, ref_img, ref_box = _scene()
+    ref = tiny_det.reference_features(ref_img, ref_box)
+    boxes = np.array([[40.0, 30.0, 80.0, 60.0], [0.0, 0.0, 20.0, 10.0]])
+    x, windows = refine_inputs(tiny_det, img, boxes, ref)
+    assert x.shape == (2, REFINE_IN_CHANNELS, G, G) and x.dtype == torch.float32
+    mask = x[:, -1].numpy()
+    # The candidate's longer side is half the crop's: G/2 cells; its shorter side 3/4 of that.
+    np.testing.assert_allclose(mask.sum((1, 2)), [G / 2 * G / 2 * 0.75, G / 2 * G / 2 * 0.5], atol=1e-4)
+    assert mask[0, G // 2, G // 2] == 1 and mask[0, 0, 0] == 0
+    colour = x[0, 71 + 6 + 2].numpy()  # the colour back-projection channel (target_inputs' order)
+    assert colour[G // 2, G // 2] > 0.5 > colour[0, 0]  # the red box matches the red reference
+    np.testing.assert_allclose(windows[0], [20.0, 5.0, 80.0])
+
+
+def _toy_items(n: int, seed: int = 0) -> dict:
+    """Crops whose target is a bright square: the head must read where it is, and whether it is there."""
+    rng = np.random.default_rng(seed)
+    x = torch.randn(n, REFINE_IN_CHANNELS, G, G) * 0.1
+    cand = np.array([0.25, 0.25, 0.75, 0.75])  # the candidate: the crop's middle half, in crop sides
+    deltas, on, ious = np.zeros((n, 4)), np.zeros(n), np.zeros(n)
+    for i in range(n):
+        if i % 5 == 4:  # no target in this crop
+            continue
+        s = int(rng.integers(5, 10))
+        r, c = (int(v) for v in rng.integers(1, G - s, 2))
+        x[i, :8, r : r + s, c : c + s] += 1.0
+        t = np.array([c, r, c + s, r + s]) / G
+        deltas[i], on[i], ious[i] = t - cand, 1.0, box_iou(t, cand)
+    x[:, -1, 4:12, 4:12] = 1.0
+    return {"x": x.half(), "deltas": torch.tensor(deltas).float(), "on": torch.tensor(on).float(),
+            "iou": torch.tensor(ious).float(), "group": torch.arange(n)}  # fmt: skip
+
+
+def test_refine_head_learns_where_the_target_is():
+    torch.manual_seed(0)
+    items = _toy_items(160)
+    head, log = train_refine_head(items, steps=300, batch=32, lr=2e-3, val_share=0.2)
+    best = next(v for v in log["val"] if v["step"] == log["best_step"])
+    assert best["hit_after"] >= 0.8 > best["hit_before"] + 0.2, best
+    assert best["cls_acc"] >= 0.9 and log["pairs"] == {"train": 128, "val": 32}
+
+
+def test_refine_loss_has_gradients_and_ignores_boxes_off_target():
+    head = RefineHead(width=16, hidden=32)
+    y = head(torch.randn(4, REFINE_IN_CHANNELS, G, G))
+    on = torch.tensor([1.0, 0.0, 1.0, 0.0])
+    loss, parts = refine_loss(y, torch.randn(4, 4), on)
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in head.parameters())
+    # The box loss reads only the candidates on the target.
+    d = torch.zeros(4, 4)
+    d[[1, 3]] = 100.0
+    _, far = refine_loss(y.detach(), d, on)
+    d[[1, 3]] = 0.0
+    _, near = refine_loss(y.detach(), d, on)
+    assert far["box"] == pytest.approx(near["box"]) and set(parts) == {"box", "cls"}
+
+
+def test_fusion_is_a_logistic_regression_on_both_logits(rng):
+    p_rank, p_on = rng.uniform(0.01, 0.99, 50), rng.uniform(0.01, 0.99, 50)
+    np.testing.assert_allclose(fuse({}, p_rank, p_on), p_rank * p_on)
+    X = fuse_inputs(p_rank, p_on)
+    np.testing.assert_allclose(X[:, 0], np.log(p_rank / (1 - p_rank)))
+    fusion = {"w": torch.tensor([1.0, 1.0]), "b": torch.tensor(0.0)}
+    want = 1 / (1 + (1 - p_rank) * (1 - p_on) / (p_rank * p_on))
+    np.testing.assert_allclose(fuse(fusion, p_rank, p_on), want, rtol=1e-5)
+    y = (X[:, 1] + 0.1 * rng.normal(size=50) > 0).astype(float)  # only the second stage matters
+    fitted = fit_fusion(X, y)
+    assert fitted["w"][1] > 3 * abs(float(fitted["w"][0]))
+
+
+def _shifting_refiner(dx: float, logit: float = 4.0) -> RefineHead:
+    """A head that moves every box right by ``dx`` crop sides and calls it on-target."""
+    head = RefineHead(width=16, hidden=32)
+    with torch.no_grad():
+        head.fc[-1].weight.zero_()
+        head.fc[-1].bias.copy_(torch.tensor([dx, 0.0, dx, 0.0, logit]))
+    return head.eval()
+
+
+def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path):
+    img, ref_img, ref_box = _scene()
+    boxes, feats, _ = tiny_det.proposals(img, None, ref_img, ref_box)
+    p = tiny_det.rank(feats)
+    order = np.argsort(-p, kind="stable")
+    assert len(order) >= 3
+    plain = tiny_det(img, reference=ref_img, reference_box=ref_box)
+    assert plain.xyxy == tuple(boxes[order[0]])  # no refinement head: the first stage's box
+    state = {"refine." + k: v for k, v in _shifting_refiner(0.05).state_dict().items()}
+    state["fuse.w"], state["fuse.b"] = torch.tensor([1.0, 0.0]), torch.tensor(0.0)
+    refiner, fusion = refine_parts(state)
+    assert isinstance(refiner, RefineHead) and set(fusion) == {"w", "b"}
+    det = LiteDetector(head=tiny_det.head, appearance=tiny_det.appearance, target=tiny_det.target,
+                       refiner=refiner, fusion=fusion, pretrained=False, min_score=0.0,
+                       second_stage=3)  # fmt: skip
+    det.extractor = tiny_det.extractor  # the same random XFeat
+    d = det(img, reference=ref_img, reference_box=ref_box)
+    top = boxes[order[:3]]
+    want = apply_deltas(top, np.tile([0.05, 0, 0.05, 0], (3, 1)), crop_windows(top))
+    want[:, [0, 2]] = want[:, [0, 2]].clip(0, img.shape[1])
+    # The three refined boxes lead the proposals; the fusion weighs the first stage alone here.
+    got = np.array([q["xyxy"] for q in d.proposals[:3]])
+    k = [int(np.abs(want - g).max(1).argmin()) for g in got]
+    np.testing.assert_allclose(got, want[k], atol=1e-6)
+    assert d.proposals[0]["xyxy"] == list(d.xyxy) and d.source == "detector"
+    np.testing.assert_allclose([q["score"] for q in d.proposals[:3]], p[order[:3]][k], rtol=1e-6)
+    assert [q["xyxy"] for q in d.proposals[3:]] == [list(b) for b in boxes[order[3 : len(d.proposals)]]]
+    # Off: the first stage's answer.
+    off = LiteDetector(head=tiny_det.head, appearance=tiny_det.appearance, target=tiny_det.target,
+                       refiner=refiner, fusion=fusion, pretrained=False, min_score=0.0,
+                       second_stage=0)  # fmt: skip
+    off.extractor = tiny_det.extractor
+    assert off(img, reference=ref_img, reference_box=ref_box).xyxy == plain.xyxy
+    # Weights files carry it: refine. and fuse. keys, loaded with the rest.
+    path = tmp_path / "det.safetensors"
+    full = {"head." + k: v for k, v in ProposalHead().state_dict().items()}
+    save_file({**full, **{k: v.contiguous() for k, v in state.items()}}, str(path))
+    loaded = LiteDetector(weights=str(path))
+    assert isinstance(loaded.refiner, RefineHead) and torch.equal(loaded.fusion["w"], fusion["w"])
+
+
+def test_second_stage_config_is_checked():
+    with pytest.raises(ValueError, match="second_stage"):
+        LiteConfig(second_stage=-1)
+    with pytest.raises(ValueError, match="second_stage_passes"):
+        LiteConfig(second_stage_passes=0)
