@@ -192,3 +192,15 @@ def test_second_stage_config_is_checked():
         LiteConfig(second_stage=-1)
     with pytest.raises(ValueError, match="second_stage_passes"):
         LiteConfig(second_stage_passes=0)
+
+
+def test_a_broken_refinement_head_is_a_weights_error(tmp_path):
+    from dvmcli.errors import WeightsError
+
+    state = {"head." + k: v for k, v in ProposalHead().state_dict().items()}
+    good = {"refine." + k: v for k, v in RefineHead(width=16, hidden=32).state_dict().items()}
+    good["refine.fc.3.weight"] = torch.zeros(5, 7)  # the wrong shape for a hidden layer of 32
+    path = tmp_path / "det.safetensors"
+    save_file({**state, **good}, str(path))
+    with pytest.raises(WeightsError, match="refinement head does not load"):
+        LiteDetector(weights=str(path))

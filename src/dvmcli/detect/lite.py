@@ -379,7 +379,11 @@ class LiteDetector:
             rw = resolve_weights(self.config.weights)
             state = load_state_dict(rw.path)
             head_state, self.appearance, self.target, ranker = detector_parts(state)
-            self.refiner, self.fusion = refine_parts(state)
+            try:
+                self.refiner, self.fusion = refine_parts(state)
+            except (RuntimeError, KeyError) as exc:
+                first = str(exc).splitlines()[0]
+                raise WeightsError(f"{rw.path}: its refinement head does not load ({first})") from None
             try:
                 self.head.load_state_dict(head_state, strict=True)
             except RuntimeError as exc:

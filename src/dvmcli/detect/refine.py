@@ -1,16 +1,17 @@
 """The lite detector's second stage: a box-refinement head on a zoomed crop of each candidate.
 
 The first stage sees the query at 320 px, where a typical object spans 5-10
-cells of XFeat's 1/8 map, so its boxes are coarse: on test-split scenes a third
-of its misses are the right object under a box of IoU 0.2-0.5. The second
+cells of XFeat's 1/8 map, so its boxes are coarse: on test-split scenes half
+of its misses were the right object under a box of IoU 0.2-0.5. The second
 stage looks again, closer (Faster R-CNN's second stage, on a crop instead of
 RoI pooling): a square crop twice the candidate's longer side, around its
 centre, resized to :data:`REFINE_SIZE` px, goes through the same frozen parts
 as the first stage (XFeat, the proposal, appearance and target heads, the
 reference's correlations), and :class:`RefineHead` reads them with the
 candidate's box drawn in as one more channel. It answers with the target's
-box and the probability that the candidate lies on the target at all, which
-re-ranks the first stage's best few.
+box and the probability that the candidate lies on the target at all, fused
+with the first stage's score (and re-ranking its best few, where
+``LiteConfig.second_stage`` asks for more than the best one).
 
 Frames: boxes ``(x0, y0, x1, y1)`` in pixels of the image given. Box offsets
 are in units of the crop's side, so they do not depend on the object's size.
@@ -35,7 +36,8 @@ from dvmcli.detect.lite import (
 )
 
 __all__ = ["REFINE_CONTEXT", "REFINE_IN_CHANNELS", "REFINE_SIZE", "RefineHead", "apply_deltas", "box_deltas",
-           "fuse", "refine", "refine_inputs", "refine_loss", "refine_parts"]  # fmt: skip
+           "crop_windows", "fuse", "fuse_inputs", "refine", "refine_inputs", "refine_loss",
+           "refine_parts"]  # fmt: skip
 
 REFINE_SIZE = 128  # crop side, px: 16x16 XFeat cells
 REFINE_CONTEXT = 2.0  # crop side / the candidate's longer side: room for a box half the object's size
