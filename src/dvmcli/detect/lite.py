@@ -631,6 +631,24 @@ class LiteDetector:
             return boxes, obj
         return np.concatenate([boxes, np.asarray(extra_b)]), np.concatenate([obj, np.asarray(extra_s)])
 
+    def refine_best(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
+                    order: np.ndarray, k: int | None = None):  # fmt: skip
+        """The refinement head on the best ``k`` proposals (default ``LiteConfig.second_stage``).
+
+        ``boxes`` ``(N, 4)`` image px, ``order`` their ranking, best first. Returns the indices
+        refined ``(k,)``, their refined boxes ``(k, 4)`` and on-target probabilities ``(k,)``;
+        None where ``k`` is 0 or the weights lack the refinement, appearance or target head.
+        """
+        from dvmcli.detect.refine import refine
+
+        k = self.config.second_stage if k is None else k
+        if not k or self.refiner is None or self.target is None or self.appearance is None or not len(order):
+            return None
+        top = order[:k]
+        ref = self.reference_features(reference, reference_box)
+        refined, p_on = refine(self, self.refiner, image, boxes[top], ref, self.config.second_stage_passes)
+        return top, refined, p_on
+
     def second_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
                      p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, ...]:  # fmt: skip
         """The refinement head on the best ``LiteConfig.second_stage`` proposals (image px).
@@ -639,16 +657,13 @@ class LiteDetector:
         for the refined ones) and the new order: the refined ones first, by fused probability, then
         the rest as before. Unchanged where the stage is off or the weights have no refinement head.
         """
-        from dvmcli.detect.refine import fuse, refine
+        from dvmcli.detect.refine import fuse
 
-        k = self.config.second_stage
-        if not k or self.refiner is None or self.target is None or self.appearance is None or not len(order):
+        best = self.refine_best(image, reference, reference_box, boxes, order)
+        if best is None:
             return boxes, p, order
-        ref = self.reference_features(reference, reference_box)
-        if ref.embedding is None:
-            return boxes, p, order
-        top = order[:k]
-        refined, p_on = refine(self, self.refiner, image, boxes[top], ref, self.config.second_stage_passes)
+        top, refined, p_on = best
+        k = len(top)
         boxes, p = boxes.copy(), p.copy()
         boxes[top] = refined
         p[top] = fuse(self.fusion, p[top], p_on)
@@ -715,10 +730,9 @@ class LiteDetector:
                 )
                 warnings.append(f"the reference is used whole and {why}: the whole query was used")
                 full = (0.0, 0.0, float(w), float(h))
-                self.last_proposals = list(ranked())
-                return Detection(
-                    full, float(p[best]), float(whole[k]), "full-image", ranked(), tuple(warnings)
-                )
+                props = ranked()
+                self.last_proposals = list(props)
+                return Detection(full, float(p[best]), float(whole[k]), "full-image", props, tuple(warnings))
         if reference is not None and ranking != "prompt":
             boxes, p, order = self.second_stage(image, reference, reference_box, boxes, p, order)
             best = order[0]

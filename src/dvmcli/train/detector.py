@@ -117,7 +117,7 @@ def cache_scene_inputs(folders: list[Path], out: Path | None = None, size: int =
     inputs, targets = [], []
     t0 = time.perf_counter()
     for n, (folder, sc) in enumerate(items, 1):
-        img = np.asarray(Image.open(folder / sc["image"]).convert("RGB"))
+        img = _rgb(folder / sc["image"])
         lab = np.asarray(Image.open(folder / sc["masks"]))
         for view in (0, 1):
             im, lb = (img, lab) if view == 0 else _zoom(rng, img, lab, sc["targets"])
@@ -255,12 +255,12 @@ def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None,
     """Ranking inputs, labels (IoU >= 0.5), image index and IoU with the target of every proposal
     on a folder's scene pairs: ``(N, F)``, ``(N,)``, ``(N,)``, ``(N,)``."""
     folder = Path(folder)
-    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = _scene_pairs(folder)
     rows = rows[:limit] if limit else rows
     feats, labels, groups, ious = [], [], [], []
     for n, r in enumerate(rows):
-        q = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
-        ref = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        q = _rgb(folder / r["query"])
+        ref = _rgb(folder / r["ref"])
         boxes, f, _ = det.proposals(q, r.get("prompt"), ref, r.get("ref_bbox"))
         if not len(boxes):
             continue
@@ -272,6 +272,16 @@ def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None,
         if progress:
             progress(n + 1, len(rows))
     return np.concatenate(feats), np.concatenate(labels), np.concatenate(groups), np.concatenate(ious)
+
+
+def _scene_pairs(folder: Path) -> list[dict]:
+    """The rows of a `dvm synth --scenes` folder's scene_pairs.jsonl."""
+    return [json.loads(x) for x in (Path(folder) / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+
+
+def _rgb(path: Path) -> np.ndarray:
+    """A rendered image as ``(H, W, 3)`` uint8 RGB."""
+    return np.asarray(Image.open(path).convert("RGB"))
 
 
 def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> tuple[np.ndarray, float]:
@@ -548,7 +558,7 @@ def appearance_pairs(folder: Path, inputs: torch.Tensor, cache_offset: int, size
 
     ext = get_extractor("xfeat")
     folder = Path(folder)
-    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = _scene_pairs(folder)
     rows = rows[:limit] if limit else rows
     scenes: dict[str, tuple[list, list[int], float]] = {}
     items = []
@@ -573,7 +583,7 @@ def appearance_pairs(folder: Path, inputs: torch.Tensor, cache_offset: int, size
         b = r["bbox"]
         side = max(b[2] - b[0], b[3] - b[1]) * sx
         s = min(REF_SIZES, key=lambda z: abs(np.log(side / (z / 1.15))))
-        ref = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        ref = _rgb(folder / r["ref"])
         mask = np.asarray(Image.open(folder / r["ref"].replace(".png", "_mask.png"))).astype(np.float32) / 255
         crop = crop_square(ref, r["ref_bbox"], s, 1.15)[0]
         mcrop = crop_square(mask, r["ref_bbox"], s, 1.15)[0]
@@ -689,14 +699,14 @@ def target_pairs(det: LiteDetector, folder: Path, inputs: torch.Tensor, cache_of
     ``(1, h, w)`` over the scene, and CenterNet targets of the target object alone.
     """
     folder = Path(folder)
-    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = _scene_pairs(folder)
     rows = rows[:limit] if limit else rows
     g = size // STRIDE
     cur_sid, items = None, []
     for n, r in enumerate(rows, 1):
         sid, k = r["id"].rsplit("-t", 1)
         if sid != cur_sid:  # the last scene read is kept: a scene's pairs follow one another
-            img = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
+            img = _rgb(folder / r["query"])
             lab = np.asarray(Image.open(folder / r["query"].replace(".png", "_labels.png")))
             work = cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
             lab = cv2.resize(lab, (size, size), interpolation=cv2.INTER_NEAREST)
@@ -704,7 +714,7 @@ def target_pairs(det: LiteDetector, folder: Path, inputs: torch.Tensor, cache_of
         t = centernet_targets((lab == int(k) + 1).astype(np.uint8), g, g)
         if len(t["centres"]) != 1:
             continue  # the target is hidden, or too small to label
-        ref_img = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        ref_img = _rgb(folder / r["ref"])
         ref = det.reference_features(ref_img, r.get("ref_bbox"))
         if ref.embedding is None:
             raise ValueError("the target head needs a detector with an appearance head")
@@ -817,15 +827,15 @@ def refine_items(det: LiteDetector, folder: Path, limit: int | None = None, seed
 
     folder = Path(folder)
     rng = np.random.default_rng(seed)
-    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = _scene_pairs(folder)
     by_scene: dict[str, list] = {}
     for r in rows:
         by_scene.setdefault(r["id"].rsplit("-t", 1)[0], []).append(r["bbox"])
     rows = rows[start : start + limit] if limit else rows[start:]
     xs, deltas, on, ious, groups = [], [], [], [], []
     for n, r in enumerate(rows):
-        q = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
-        ref_img = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        q = _rgb(folder / r["query"])
+        ref_img = _rgb(folder / r["ref"])
         cands = []
         if top > 0:
             boxes, feats, _ = det.proposals(q, r.get("prompt"), ref_img, r.get("ref_bbox"))
@@ -928,23 +938,23 @@ def collect_fusion_data(det: LiteDetector, folder: Path, limit: int | None = Non
     """The second stage's candidates on a folder's scene pairs: ``(N, 2)``
     :func:`~dvmcli.detect.refine.fuse_inputs`, ``(N,)`` labels (the refined box at IoU >= 0.5
     with the target) and ``(N,)`` pair indices. ``det`` needs a refinement head."""
-    from dvmcli.detect.refine import fuse_inputs, refine
+    from dvmcli.detect.refine import fuse_inputs
 
-    if det.refiner is None:
-        raise ValueError("the detector has no refinement head: nothing to fuse")
+    if det.refiner is None or det.appearance is None or det.target is None:
+        raise ValueError("the detector has no refinement head (or the heads it reads): nothing to fuse")
     folder = Path(folder)
-    rows = [json.loads(x) for x in (folder / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    rows = _scene_pairs(folder)
     rows = rows[:limit] if limit else rows
     X, y, g = [], [], []
     for n, r in enumerate(rows):
-        q = np.asarray(Image.open(folder / r["query"]).convert("RGB"))
-        ref_img = np.asarray(Image.open(folder / r["ref"]).convert("RGB"))
+        q = _rgb(folder / r["query"])
+        ref_img = _rgb(folder / r["ref"])
         boxes, feats, _ = det.proposals(q, r.get("prompt"), ref_img, r.get("ref_bbox"))
         if len(boxes):
             p = det.rank(feats)
-            top = np.argsort(-p, kind="stable")[: max(det.config.second_stage, 1)]
-            ref = det.reference_features(ref_img, r.get("ref_bbox"))
-            refined, p_on = refine(det, det.refiner, q, boxes[top], ref, det.config.second_stage_passes)
+            order = np.argsort(-p, kind="stable")
+            k = max(det.config.second_stage, 1)
+            top, refined, p_on = det.refine_best(q, ref_img, r.get("ref_bbox"), boxes, order, k)
             X.append(fuse_inputs(p[top], p_on))
             y.append(np.array([box_iou(b, r["bbox"]) >= 0.5 for b in refined], np.float64))
             g.append(np.full(len(top), n))
