@@ -406,7 +406,7 @@ def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
     out = tmp_path / "det.safetensors"
     args = ["--steps", "5", "--batch", "4", "--rank-pairs", "6", "--app-steps", "5", "--app-pairs", "6",
             "--target-steps", "5", "--target-pairs", "6", "--refine-steps", "5",
-            "--refine-pairs", "6"]  # fmt: skip
+            "--refine-pairs", "6", "--verify-steps", "3", "--verify-pairs", "6"]  # fmt: skip
     r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(out), *args])
     assert r.exit_code == 0, r.output
     det = LiteDetector(weights=str(out))
@@ -414,6 +414,7 @@ def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
     assert "both.w1" in det.ranker or "both.w" in det.ranker  # listwise unless no proposal hit
     assert det.appearance is not None and det.similarity_index == RANK_FEATURES.index("appearance")
     assert det.target is not None and det.refiner is not None and set(det.fusion) == {"w", "b"}
+    assert det.verifier is not None and det.fusion["w"].numel() == 3  # the fusion weighs the verifier
     p = _pairs(scenes)[0]
     q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
     ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
@@ -430,6 +431,7 @@ def test_train_detector_cli_writes_loadable_weights(scenes, tmp_path):
     a, b = load_file(out), load_file(again)
     assert any(k.startswith("tgt.") for k in a)
     assert any(k.startswith("refine.") for k in b)  # the refinement head kept from --init
+    assert any(k.startswith("verify.") for k in b)  # and the verifier
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith(("rank.", "fuse.")))
     r = CliRunner().invoke(cli, ["train-detector", str(tmp_path), "-o", str(out)])
     assert r.exit_code == 2 and "not a `dvm synth --scenes` folder" in r.output

@@ -756,6 +756,10 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
               help="Refinement-head steps (the second stage); 0 keeps --init's, if any.")  # fmt: skip
 @click.option("--refine-pairs", type=click.IntRange(1), default=8000, show_default=True,
               help="Scene pairs after the rank pairs that the refinement head learns from.")  # fmt: skip
+@click.option("--verify-steps", type=click.IntRange(0), default=0, show_default=True,
+              help="Verifier steps (the second stage's identity check); 0 keeps --init's.")  # fmt: skip
+@click.option("--verify-pairs", type=click.IntRange(1), default=30000, show_default=True,
+              help="Scene pairs after the rank pairs that the verifier learns from.")  # fmt: skip
 @click.option("--init", default=None, help="Start from these lite-detector weights (path or bundled name).")
 @click.option("--cache", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Cache file of the head's inputs: read if it exists, else written.")  # fmt: skip
@@ -763,10 +767,10 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
 @click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
               help="torch threads; 0: default.")  # fmt: skip
 def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs,
-                   target_steps, target_pairs, rank_hidden, refine_steps, refine_pairs, init, cache, seed,
-                   threads) -> None:  # fmt: skip
-    """Train the lite detector (proposal, appearance, target and refinement heads, rankers) on
-    `dvm synth --scenes`."""
+                   target_steps, target_pairs, rank_hidden, refine_steps, refine_pairs, verify_steps,
+                   verify_pairs, init, cache, seed, threads) -> None:  # fmt: skip
+    """Train the lite detector (proposal, appearance, target and refinement heads, verifier,
+    rankers) on `dvm synth --scenes`."""
     import torch
 
     from dvmcli.train.detector import train_lite_detector
@@ -787,7 +791,8 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
             summary = train_lite_detector(list(scenes), output, steps, batch, lr, time_budget, rank_pairs,
                                           seed, init, cache, app_steps, app_pairs, target_steps,
                                           target_pairs, rank_hidden, refine_steps, refine_pairs,
-                                          tick)  # fmt: skip
+                                          verify_steps=verify_steps, verify_pairs=verify_pairs,
+                                          progress=tick)  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
     _console().print(json.dumps(summary, indent=1))

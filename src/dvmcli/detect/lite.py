@@ -87,8 +87,10 @@ class LiteConfig:
     # The second stage (dvmcli.detect.refine): the first stage's best proposals re-examined on a
     # zoomed crop, their boxes corrected, their scores fused (and, for more than one, re-ranked).
     # 0: off. It needs a reference, a refinement head in the weights, and a ranking that reads the
-    # reference ("both" or "reference"). 1: re-ranking the best 3 or 6 found no more targets.
-    second_stage: int = 1
+    # reference ("both" or "reference"). 3: with the verifier (dvmcli.detect.verify) in the fusion,
+    # re-ranking the best 3 finds the most targets on training-split scenes (best 1, 2, 3, 4, 6
+    # compared); without a verifier, re-ranking found no more than the best 1 alone.
+    second_stage: int = 3
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
     target_proposals: int = 6  # the target head's best peaks added as proposals (0: none; needs a reference)
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is
@@ -358,12 +360,13 @@ class LiteDetector:
     def __init__(self, config: LiteConfig | None = None, head: ProposalHead | None = None,
                  ranker: dict[str, torch.Tensor] | None = None, pretrained: bool = True,
                  appearance: AppearanceHead | None = None, target: TargetHead | None = None,
-                 refiner=None, fusion: dict[str, torch.Tensor] | None = None,
+                 refiner=None, fusion: dict[str, torch.Tensor] | None = None, verifier=None,
                  **overrides) -> None:  # fmt: skip
         """``overrides`` replace fields of ``config`` (``ranking="prompt"``, ``weights=PATH``)."""
         from dataclasses import replace
 
-        from dvmcli.detect.refine import refine_parts
+        from dvmcli.detect.refine import fusion_uses_similarity, refine_parts
+        from dvmcli.detect.verify import verify_parts
         from dvmcli.features import get_extractor
         from dvmcli.weights import load_state_dict, resolve_weights
 
@@ -374,6 +377,7 @@ class LiteDetector:
         self.target: TargetHead | None = target
         self.refiner = refiner  # the second stage's RefineHead, or None
         self.fusion: dict[str, torch.Tensor] = dict(fusion or {})
+        self.verifier = verifier  # the second stage's VerifyNet, or None
         self.weights_name, self.sha256 = "random", ""
         if head is None and pretrained:
             rw = resolve_weights(self.config.weights)
@@ -385,13 +389,20 @@ class LiteDetector:
                 first = str(exc).splitlines()[0]
                 raise WeightsError(f"{rw.path}: its refinement head does not load ({first})") from None
             try:
+                self.verifier = verify_parts(state)
+            except (RuntimeError, KeyError) as exc:
+                first = str(exc).splitlines()[0]
+                raise WeightsError(f"{rw.path}: its verifier does not load ({first})") from None
+            if fusion_uses_similarity(self.fusion) and self.verifier is None:
+                raise WeightsError(f"{rw.path}: its score fusion weighs a verifier the file does not have")
+            try:
                 self.head.load_state_dict(head_state, strict=True)
             except RuntimeError as exc:
                 first = str(exc).splitlines()[0]
                 raise WeightsError(f"{rw.path}: not lite-detector weights ({first})") from None
             self.weights_name, self.sha256 = rw.name, rw.sha256
         self.head.eval()
-        for part in (self.appearance, self.target, self.refiner):
+        for part in (self.appearance, self.target, self.refiner, self.verifier):
             if part is not None:
                 part.eval()
         # Ranking: per ranking name, weights over RANK_FEATURES (0 where unused) and a bias.
@@ -636,10 +647,12 @@ class LiteDetector:
         """The refinement head on the best ``k`` proposals (default ``LiteConfig.second_stage``).
 
         ``boxes`` ``(N, 4)`` image px, ``order`` their ranking, best first. Returns the indices
-        refined ``(k,)``, their refined boxes ``(k, 4)`` and on-target probabilities ``(k,)``;
-        None where ``k`` is 0 or the weights lack the refinement, appearance or target head.
+        refined ``(k,)``, their refined boxes ``(k, 4)``, on-target probabilities ``(k,)`` and
+        the verifier's cosines ``(k,)`` (None without a verifier); None
+        where ``k`` is 0 or the weights lack the refinement, appearance or target head.
         """
         from dvmcli.detect.refine import refine
+        from dvmcli.detect.verify import verify_similarity
 
         k = self.config.second_stage if k is None else k
         if not k or self.refiner is None or self.target is None or self.appearance is None or not len(order):
@@ -647,7 +660,10 @@ class LiteDetector:
         top = order[:k]
         ref = self.reference_features(reference, reference_box)
         refined, p_on = refine(self, self.refiner, image, boxes[top], ref, self.config.second_stage_passes)
-        return top, refined, p_on
+        sim = None
+        if self.verifier is not None:
+            sim = verify_similarity(self.verifier, reference, reference_box, image, refined)
+        return top, refined, p_on, sim
 
     def second_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
                      p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, ...]:  # fmt: skip
@@ -662,11 +678,11 @@ class LiteDetector:
         best = self.refine_best(image, reference, reference_box, boxes, order)
         if best is None:
             return boxes, p, order
-        top, refined, p_on = best
+        top, refined, p_on, sim = best
         k = len(top)
         boxes, p = boxes.copy(), p.copy()
         boxes[top] = refined
-        p[top] = fuse(self.fusion, p[top], p_on)
+        p[top] = fuse(self.fusion, p[top], p_on, sim)
         return boxes, p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
 
     def _colour_proposals(self, work, out, like, boxes, obj):

@@ -35,14 +35,16 @@ from dvmcli.detect.lite import (
     target_inputs,
 )
 
-__all__ = ["REFINE_CONTEXT", "REFINE_IN_CHANNELS", "REFINE_SIZE", "RefineHead", "apply_deltas", "box_deltas",
-           "crop_windows", "fuse", "fuse_inputs", "refine", "refine_inputs", "refine_loss",
-           "refine_parts"]  # fmt: skip
+__all__ = ["REFINE_CONTEXT", "REFINE_IN_CHANNELS", "REFINE_SIZE", "VERIFY_SCALE", "RefineHead",
+           "apply_deltas", "box_deltas", "crop_windows", "fuse", "fuse_inputs", "fusion_uses_similarity",
+           "refine", "refine_inputs", "refine_loss", "refine_parts"]  # fmt: skip
 
 REFINE_SIZE = 128  # crop side, px: 16x16 XFeat cells
 REFINE_CONTEXT = 2.0  # crop side / the candidate's longer side: room for a box half the object's size
 # The target head's inputs, its six outputs on the crop, and the candidate's box coverage per cell.
 REFINE_IN_CHANNELS = TARGET_IN_CHANNELS + 6 + 1
+# The verifier's cosine enters the fusion over InfoNCE's temperature (it was trained at 0.1).
+VERIFY_SCALE = 10.0
 
 
 class RefineHead(nn.Module):
@@ -186,16 +188,36 @@ def _logit(p: np.ndarray) -> np.ndarray:
     return np.log(p) - np.log1p(-p)
 
 
-def fuse_inputs(p_rank: np.ndarray, p_on: np.ndarray) -> np.ndarray:
-    """``(N, 2)``: the logits of the first stage's ranking probability and the second's on-target one."""
-    return np.stack([_logit(p_rank), _logit(p_on)], 1)
+def fuse_inputs(p_rank: np.ndarray, p_on: np.ndarray, similarity: np.ndarray | None = None) -> np.ndarray:
+    """``(N, 2)``: the logits of the first stage's ranking probability and the second's on-target
+    one; ``(N, 3)`` with the verifier's cosine over its temperature (:data:`VERIFY_SCALE`) where
+    ``similarity`` ``(N,)`` is given (:func:`dvmcli.detect.verify.verify_similarity`)."""
+    cols = [_logit(p_rank), _logit(p_on)]
+    if similarity is not None:
+        cols.append(np.asarray(similarity, np.float64) * VERIFY_SCALE)
+    return np.stack(cols, 1)
 
 
-def fuse(fusion: dict[str, torch.Tensor], p_rank: np.ndarray, p_on: np.ndarray) -> np.ndarray:
+def fusion_uses_similarity(fusion: dict[str, torch.Tensor]) -> bool:
+    """Whether a fusion was fitted with the verifier's cosine (three weights, not two)."""
+    return "w" in fusion and int(fusion["w"].numel()) == 3
+
+
+def fuse(fusion: dict[str, torch.Tensor], p_rank: np.ndarray, p_on: np.ndarray,
+         similarity: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Probability ``(N,)`` that each refined candidate holds the target at IoU >= 0.5: a logistic
-    regression (``fusion["w"]`` ``(2,)``, ``fusion["b"]``) on :func:`fuse_inputs`; without one,
-    the product of the two probabilities."""
+    regression (``fusion["w"]`` ``(2,)`` or ``(3,)``, ``fusion["b"]``) on :func:`fuse_inputs`;
+    without one, the product of the two probabilities.
+
+    Raises:
+        ValueError: the fusion weighs the verifier's cosine and ``similarity`` is None.
+    """
     if "w" not in fusion:
         return np.asarray(p_rank, np.float64) * np.asarray(p_on, np.float64)
-    z = fuse_inputs(p_rank, p_on) @ fusion["w"].double().numpy() + float(fusion["b"])
+    if fusion_uses_similarity(fusion):
+        if similarity is None:
+            raise ValueError("this score fusion weighs the verifier's cosine: give similarity")
+    else:
+        similarity = None
+    z = fuse_inputs(p_rank, p_on, similarity) @ fusion["w"].double().numpy() + float(fusion["b"])
     return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))

@@ -45,7 +45,8 @@ from dvmcli.eval.metrics import box_iou
 __all__ = [
     "cache_scene_inputs", "centernet_targets", "collect_rank_data", "fit_listwise", "fit_rankers",
     "head_loss", "target_pairs", "train_head", "train_lite_detector", "train_target_head", "refine_items",
-    "train_refine_head", "collect_fusion_data", "fit_fusion",
+    "train_refine_head", "collect_fusion_data", "fit_fusion", "verifier_items", "verifier_loss",
+    "train_verifier",
 ]  # fmt: skip
 
 
@@ -382,7 +383,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                         seed: int = 0, init: str | None = None, cache: Path | None = None,
                         app_steps: int = 1500, app_pairs: int = 4000, target_steps: int = 3000,
                         target_pairs_n: int = 8000, rank_hidden: int = 16, refine_steps: int = 0,
-                        refine_pairs: int = 8000, progress=None) -> dict:  # fmt: skip
+                        refine_pairs: int = 8000, verify_steps: int = 0, verify_pairs: int = 30000,
+                        progress=None) -> dict:  # fmt: skip
     """The lite detector's four parts on `dvm synth --scenes` folders, into one safetensors file.
 
     1. The proposal head: ``steps`` steps (0: the head of ``init``).
@@ -395,14 +397,19 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     5. The second stage's refinement head: ``refine_steps`` steps on the ``refine_pairs`` scene
        pairs that follow the rank pairs (0: the one of ``init``, if any); then, where there is
        one, the fusion of the two stages' scores, refitted on the rank pairs.
+    6. The second stage's verifier: ``verify_steps`` steps on the ``verify_pairs`` scene pairs
+       that follow the rank pairs (0: the one of ``init``, if any); the fusion then weighs its
+       cosine too.
 
     ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write.
     ``progress(stage, done, total)`` with stage in "cache", "head", "appearance pairs",
-    "appearance", "target pairs", "target", "rank", "refine pairs", "refine", "fusion".
+    "appearance", "target pairs", "target", "rank", "refine pairs", "refine", "verify pairs",
+    "verify", "fusion".
     """
     from safetensors.torch import save_file
 
     from dvmcli.detect.refine import refine_parts
+    from dvmcli.detect.verify import verify_parts
     from dvmcli.weights import load_state_dict, resolve_weights
 
     if not folders:
@@ -413,11 +420,12 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     if init is None and (steps == 0 or app_steps == 0):
         raise ValueError("steps=0 or app_steps=0 keeps a part of an existing detector: give init")
     t0 = time.perf_counter()
-    head, app, tgt, refiner = ProposalHead(), None, None, None
+    head, app, tgt, refiner, verifier = ProposalHead(), None, None, None, None
     if init is not None:
         init_state = load_state_dict(resolve_weights(init).path)
         head_state, app, tgt, _ = detector_parts(init_state)
         refiner, _ = refine_parts(init_state)
+        verifier = verify_parts(init_state)
         head.load_state_dict(head_state)
     log: dict = {"steps": 0}
     app_log: dict = {"steps": 0}
@@ -500,8 +508,25 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
         refiner, ref_log = train_refine_head(items, refine_steps, seed=seed, progress=tick("refine"),
                                              time_budget_s=time_budget_s)  # fmt: skip
         del items, parts
+    ver_log: dict = {"steps": 0}
+    if verify_steps > 0:
+        parts = []
+        for f in folders:
+            try:
+                it = verifier_items(Path(f), max(1, verify_pairs // len(folders)), seed, start=per,
+                                    progress=tick("verify pairs"))  # fmt: skip
+            except ValueError:
+                continue  # every pair of this folder went to the rankers, or none shows its target
+            parts.append(it)
+        if not parts:
+            raise ValueError(f"no scene pairs left after the {per} rank pairs per folder for the verifier")
+        items = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        verifier, ver_log = train_verifier(items, verify_steps, seed=seed, progress=tick("verify"),
+                                           time_budget_s=time_budget_s, init=verifier)  # fmt: skip
+        del items, parts
     if refiner is not None:
-        det = LiteDetector(head=head, appearance=app, target=tgt, ranker=rankers, refiner=refiner)
+        det = LiteDetector(head=head, appearance=app, target=tgt, ranker=rankers, refiner=refiner,
+                           verifier=verifier)  # fmt: skip
         Xf, yf = [], []
         for f in folders:
             xf, lab, _ = collect_fusion_data(det, Path(f), per, tick("fusion"))
@@ -517,6 +542,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     if refiner is not None:
         state.update({"refine." + k: v.detach().contiguous() for k, v in refiner.state_dict().items()})
         state.update({"fuse." + k: v for k, v in fusion.items()})
+    if verifier is not None:
+        state.update({"verify." + k: v.detach().contiguous() for k, v in verifier.state_dict().items()})
     summary = {
         "model": "lite-detector", "folders": [str(f) for f in folders], "init": init,
         "head_steps": log.get("steps", 0), "head_best_step": log.get("best_step"),
@@ -528,6 +555,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
         "refine_steps": ref_log.get("steps", 0), "refine_best_step": ref_log.get("best_step"),
         "refine_val": next((v for v in ref_log.get("val", []) if v["step"] == ref_log.get("best_step")),
                            None),
+        "verify_steps": ver_log.get("steps", 0), "verify_best_step": ver_log.get("best_step"),
+        "verify_val_top1": max((v["top1"] for v in ver_log.get("val", [])), default=None),
         "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     out = Path(out)
@@ -936,8 +965,9 @@ def train_refine_head(items: dict, steps: int, batch: int = 64, lr: float = 1e-3
 
 def collect_fusion_data(det: LiteDetector, folder: Path, limit: int | None = None, progress=None):
     """The second stage's candidates on a folder's scene pairs: ``(N, 2)``
-    :func:`~dvmcli.detect.refine.fuse_inputs`, ``(N,)`` labels (the refined box at IoU >= 0.5
-    with the target) and ``(N,)`` pair indices. ``det`` needs a refinement head."""
+    :func:`~dvmcli.detect.refine.fuse_inputs` (``(N, 3)`` with a verifier), ``(N,)`` labels (the
+    refined box at IoU >= 0.5 with the target) and ``(N,)`` pair indices. ``det`` needs a
+    refinement head."""
     from dvmcli.detect.refine import fuse_inputs
 
     if det.refiner is None or det.appearance is None or det.target is None:
@@ -954,8 +984,8 @@ def collect_fusion_data(det: LiteDetector, folder: Path, limit: int | None = Non
             p = det.rank(feats)
             order = np.argsort(-p, kind="stable")
             k = max(det.config.second_stage, 1)
-            top, refined, p_on = det.refine_best(q, ref_img, r.get("ref_bbox"), boxes, order, k)
-            X.append(fuse_inputs(p[top], p_on))
+            top, refined, p_on, sim = det.refine_best(q, ref_img, r.get("ref_bbox"), boxes, order, k)
+            X.append(fuse_inputs(p[top], p_on, sim))
             y.append(np.array([box_iou(b, r["bbox"]) >= 0.5 for b in refined], np.float64))
             g.append(np.full(len(top), n))
         if progress:
@@ -969,3 +999,181 @@ def fit_fusion(X: np.ndarray, y: np.ndarray) -> dict[str, torch.Tensor]:
     """The second stage's score fusion (:func:`~dvmcli.detect.refine.fuse`): a logistic regression."""
     w, b = fit_logistic(X, y)
     return {"w": torch.tensor(w, dtype=torch.float32), "b": torch.tensor(b, dtype=torch.float32)}
+
+
+def _instance_boxes(labels: np.ndarray, min_pixels: int = 40) -> dict[int, list[float]]:
+    """The box of each instance of a label image (0: background) with at least ``min_pixels``."""
+    out = {}
+    for v in np.unique(labels):
+        if v == 0:
+            continue
+        ys, xs = np.nonzero(labels == v)
+        if len(xs) >= min_pixels:
+            out[int(v)] = [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+    return out
+
+
+def _shaken(rng: np.random.Generator, box, amount: float) -> np.ndarray:
+    """``box`` with its centre moved by up to ``amount`` of its sides and each side scaled by up
+    to exp(2 ``amount``): what a refined box looks like next to the true one."""
+    b = np.asarray(box, np.float64)
+    cx, cy, w, h = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2, b[2] - b[0], b[3] - b[1]
+    cx += rng.uniform(-amount, amount) * w
+    cy += rng.uniform(-amount, amount) * h
+    w *= np.exp(rng.uniform(-amount, amount) * 2)
+    h *= np.exp(rng.uniform(-amount, amount) * 2)
+    return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+
+
+def verifier_items(folder: Path, limit: int | None = None, seed: int = 0, start: int = 0,
+                   candidates: int = 6, progress=None) -> dict:  # fmt: skip
+    """Training items of the verifier (:class:`~dvmcli.detect.verify.VerifyNet`) from one folder.
+
+    The scene pairs ``start`` to ``start + limit`` whose target is visible. Per pair: the
+    reference's crop around its box (shaken by 5%), and ``candidates`` crops of the query, the
+    target's first (its box shaken by 12%), then up to ``candidates - 2`` other objects of the
+    scene (targets, distractors and occluders, from the instance masks, shaken alike), then
+    random squares of 20-90 px. Returns ``refs`` ``(N, 64, 64, 4)`` and ``cands``
+    ``(N, candidates, 64, 64, 4)`` uint8 (:func:`~dvmcli.detect.verify.verify_crop`) and
+    ``group`` ``(N,)`` (the pair's index).
+    """
+    from dvmcli.detect.verify import verify_crop
+
+    folder = Path(folder)
+    rng = np.random.default_rng(seed)
+    scenes = {}
+    for x in (folder / "scenes.jsonl").read_text().splitlines():
+        if x.strip():
+            s = json.loads(x)
+            scenes[s["image"]] = s
+    rows = _scene_pairs(folder)
+    rows = rows[start : start + limit] if limit else rows[start:]
+    refs, cands, groups = [], [], []
+    last: tuple[str, np.ndarray, dict] | None = None
+    for n, r in enumerate(rows):
+        scene = scenes.get(r["query"])
+        if scene is None:
+            continue
+        if last is None or last[0] != r["query"]:
+            labels = np.asarray(Image.open(folder / scene["masks"]))
+            last = (r["query"], _rgb(folder / r["query"]), _instance_boxes(labels))
+        _, q, inst = last
+        value = next((t["mask_value"] for t in scene["targets"] if t["object"] == r.get("object")), None)
+        if value is None or value not in inst:
+            continue
+        refs.append(verify_crop(_rgb(folder / r["ref"]), _shaken(rng, r["ref_bbox"], 0.05)))
+        c = [verify_crop(q, _shaken(rng, r["bbox"], 0.12))]
+        others = [v for v in inst if v != value]
+        rng.shuffle(others)
+        c += [verify_crop(q, _shaken(rng, inst[v], 0.12)) for v in others[: candidates - 2]]
+        h, w = q.shape[:2]
+        while len(c) < candidates:
+            side = rng.uniform(20, 90)
+            x, y = rng.uniform(0, max(w - side, 1)), rng.uniform(0, max(h - side, 1))
+            c.append(verify_crop(q, (x, y, x + side, y + side)))
+        cands.append(np.stack(c))
+        groups.append(n)
+        if progress:
+            progress(n + 1, len(rows))
+    if not refs:
+        raise ValueError(f"{folder}: no scene pair from {start} on shows its target: nothing to verify")
+    return {"refs": torch.from_numpy(np.stack(refs)), "cands": torch.from_numpy(np.stack(cands)),
+            "group": torch.tensor(groups)}  # fmt: skip
+
+
+class _Trained(torch.nn.Module):
+    """The verifier as :func:`_fit_head` drives it: one batch in (references, then candidates),
+    computing in ``dtype``."""
+
+    def __init__(self, net, dtype: torch.dtype):
+        super().__init__()
+        self.net, self.dtype = net, dtype
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x, self.dtype)
+
+
+def _augment(rng: np.random.Generator, crops: torch.Tensor) -> torch.Tensor:
+    """Network inputs of uint8 crops ``(N, S, S, 4)``: per crop a brightness gain and a colour
+    cast (the scenes' lights differ from the reference's), then one quarter turn and flip for all
+    (the object's pose differs anyway)."""
+    from dvmcli.detect.verify import standardise
+
+    x = crops.permute(0, 3, 1, 2).float() / 255.0
+    n = len(x)
+    gain = torch.from_numpy(np.exp(rng.normal(0, 0.25, (n, 1, 1, 1)))).float()
+    cast = torch.from_numpy(1 + rng.normal(0, 0.08, (n, 3, 1, 1))).float()
+    x[:, :3] = (x[:, :3] * gain * cast).clamp(0, 1)
+    x = torch.rot90(x, int(rng.integers(4)), (2, 3))
+    if rng.random() < 0.5:
+        x = x.flip(3)
+    return standardise(x.contiguous())
+
+
+def verifier_loss(emb: torch.Tensor, batch: int, tau: float = 0.1) -> tuple[torch.Tensor, dict]:
+    """InfoNCE of each reference against its own candidates (the first is the target) and the
+    other references' targets. ``emb``: ``(batch + batch * C, D)`` unit embeddings, the
+    references first, then each one's ``C`` candidates."""
+    ref, cand = emb[:batch], emb[batch:].view(batch, -1, emb.shape[1])
+    own = (cand * ref[:, None]).sum(-1) / tau
+    other = (ref @ cand[:, 0].T / tau).masked_fill(torch.eye(batch, dtype=torch.bool), -1e4)
+    logits = torch.cat([own, other], 1)
+    loss = F.cross_entropy(logits, torch.zeros(batch, dtype=torch.long))
+    return loss, {"top1": float((own.argmax(1) == 0).float().mean())}
+
+
+def train_verifier(items: dict, steps: int, batch: int = 32, lr: float = 2e-3, seed: int = 0,
+                   val_share: float = 0.05, precision: str | None = None, progress=None,
+                   time_budget_s: float | None = None, init=None):  # fmt: skip
+    """Fit a :class:`~dvmcli.detect.verify.VerifyNet` on :func:`verifier_items` items:
+    :func:`verifier_loss` (InfoNCE, temperature 0.1), AdamW, one-cycle schedule.
+
+    Held out: ``val_share`` of the pairs. Each evaluation records the share of held-out pairs
+    whose target is the closest of its candidates (``top1``); the best is kept. ``precision``:
+    what the convolutions compute in while training (:func:`dvmcli.features.compute_dtype`;
+    "auto": bfloat16 where the CPU has it natively, which halves the time).
+    """
+    from dvmcli.detect.verify import VerifyNet, verify_tensor
+    from dvmcli.features import compute_dtype
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = init or VerifyNet()
+    model = _Trained(net, compute_dtype(precision))
+    groups = items["group"].numpy()
+    n = len(groups)
+    held = rng.choice(n, max(1, int(n * val_share)), replace=False) if n > 1 else np.zeros(0, int)
+    is_val = np.zeros(n, bool)
+    is_val[held] = True
+    val, tr = np.nonzero(is_val)[0], np.nonzero(~is_val)[0]
+    if not len(tr):
+        tr = val
+    refs, cands = items["refs"], items["cands"]
+    C = cands.shape[1]
+    b = min(batch, len(tr))
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    log: dict = {"train": [], "val": []}
+
+    def evaluate() -> dict:
+        model.eval()
+        hits = []
+        with torch.no_grad():
+            for a in range(0, len(val), 64):
+                idx = val[a : a + 64]
+                er = net(verify_tensor(refs[idx]))
+                ec = net(verify_tensor(cands[idx].flatten(0, 1))).view(len(idx), C, -1)
+                hits.append(((ec * er[:, None]).sum(-1).argmax(1) == 0).float())
+        model.train()
+        return {"top1": float(torch.cat(hits).mean()) if hits else 0.0}
+
+    def draw():
+        idx = rng.choice(tr, b, replace=False)
+        # References and candidates turn independently: their poses differ anyway.
+        x = torch.cat([_augment(rng, refs[idx]), _augment(rng, cands[idx].flatten(0, 1))])
+        return x, b
+
+    _fit_head(model, opt, sched, steps, draw, evaluate, lambda rec: -rec["top1"], log, progress,
+              time_budget_s, loss_fn=lambda emb, bb: verifier_loss(emb, bb))  # fmt: skip
+    log["pairs"] = {"train": int(len(tr)), "val": int(len(val))}
+    return net, log
