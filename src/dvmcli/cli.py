@@ -58,8 +58,8 @@ def estimation_options(f):
         _meta_option(
             "--second-stage",
             type=click.IntRange(0),
-            help="Lite detector: its best proposals that the second stage refines on a zoomed crop "
-            "and re-ranks (default 1; 0: off).",
+            help="Lite detector: its best proposals that the second stage refines on a zoomed crop, "
+            "verifies and re-ranks (default 3; 0: off).",
         ),
         click.option(
             "--detect-ref",
