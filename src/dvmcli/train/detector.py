@@ -111,10 +111,7 @@ def cache_scene_inputs(folders: list[Path], out: Path | None = None, size: int =
     rng = np.random.default_rng(seed)
     items = []
     for folder in folders:
-        folder = Path(folder)
-        for line in (folder / "scenes.jsonl").read_text().splitlines():
-            if line.strip():
-                items.append((folder, json.loads(line)))
+        items += [(Path(folder), sc) for sc in _scenes(folder)]
     inputs, targets = [], []
     t0 = time.perf_counter()
     for n, (folder, sc) in enumerate(items, 1):
@@ -275,9 +272,28 @@ def collect_rank_data(det: LiteDetector, folder: Path, limit: int | None = None,
     return np.concatenate(feats), np.concatenate(labels), np.concatenate(groups), np.concatenate(ious)
 
 
+def _jsonl(path: Path) -> list[dict]:
+    """The rows of a .jsonl file (blank lines skipped)."""
+    return [json.loads(x) for x in Path(path).read_text().splitlines() if x.strip()]
+
+
 def _scene_pairs(folder: Path) -> list[dict]:
     """The rows of a `dvm synth --scenes` folder's scene_pairs.jsonl."""
-    return [json.loads(x) for x in (Path(folder) / "scene_pairs.jsonl").read_text().splitlines() if x.strip()]
+    return _jsonl(Path(folder) / "scene_pairs.jsonl")
+
+
+def _scenes(folder: Path) -> list[dict]:
+    """The rows of a `dvm synth --scenes` folder's scenes.jsonl."""
+    return _jsonl(Path(folder) / "scenes.jsonl")
+
+
+def _held_out(rng: np.random.Generator, groups: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the held-out and the training items: ``share`` of the groups (at least one),
+    each with all its items."""
+    ids = np.unique(groups)
+    held = rng.choice(ids, max(1, int(len(ids) * share)), replace=False)
+    is_val = np.isin(groups, held)
+    return np.nonzero(is_val)[0], np.nonzero(~is_val)[0]
 
 
 def _rgb(path: Path) -> np.ndarray:
@@ -445,9 +461,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
             head, log = train_head(data, steps, batch, lr, seed, init=head, time_budget_s=time_budget_s,
                                    progress=tick("head"))  # fmt: skip
         # Where each folder's scenes start in the cache (cache_scene_inputs: two views a scene).
-        scenes = [
-            sum(1 for x in (Path(f) / "scenes.jsonl").read_text().splitlines() if x.strip()) for f in folders
-        ]
+        scenes = [len(_scenes(f)) for f in folders]
         offsets = [2 * sum(scenes[:k]) for k in range(len(folders))]
         if app_steps > 0:
             items = []
@@ -917,10 +931,7 @@ def train_refine_head(items: dict, steps: int, batch: int = 64, lr: float = 1e-3
     rng = np.random.default_rng(seed)
     head = init or RefineHead()
     groups = items["group"].numpy()
-    ids = np.unique(groups)
-    held = rng.choice(ids, max(1, int(len(ids) * val_share)), replace=False)
-    is_val = np.isin(groups, held)
-    val, tr = np.nonzero(is_val)[0], np.nonzero(~is_val)[0]
+    val, tr = _held_out(rng, groups, val_share)
     X, D, ON, IOU = items["x"], items["deltas"], items["on"], items["iou"]
     REG = IOU >= reg_iou
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
@@ -959,7 +970,7 @@ def train_refine_head(items: dict, steps: int, batch: int = 64, lr: float = 1e-3
 
     _fit_head(head, opt, sched, steps, draw, evaluate, missed, log, progress, time_budget_s,
               loss_fn=lambda y, t: refine_loss(y, *t))  # fmt: skip
-    log["pairs"] = {"train": int(len(ids) - len(held)), "val": int(len(held))}
+    log["pairs"] = {"train": len(np.unique(groups[tr])), "val": len(np.unique(groups[val]))}
     return head, log
 
 
@@ -1003,14 +1014,10 @@ def fit_fusion(X: np.ndarray, y: np.ndarray) -> dict[str, torch.Tensor]:
 
 def _instance_boxes(labels: np.ndarray, min_pixels: int = 40) -> dict[int, list[float]]:
     """The box of each instance of a label image (0: background) with at least ``min_pixels``."""
-    out = {}
-    for v in np.unique(labels):
-        if v == 0:
-            continue
-        ys, xs = np.nonzero(labels == v)
-        if len(xs) >= min_pixels:
-            out[int(v)] = [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
-    return out
+    from dvmcli.synth.dataset import mask_box
+
+    masks = {int(v): labels == v for v in np.unique(labels) if v != 0}
+    return {v: mask_box(m) for v, m in masks.items() if int(m.sum()) >= min_pixels}
 
 
 def _shaken(rng: np.random.Generator, box, amount: float) -> np.ndarray:
@@ -1041,11 +1048,7 @@ def verifier_items(folder: Path, limit: int | None = None, seed: int = 0, start:
 
     folder = Path(folder)
     rng = np.random.default_rng(seed)
-    scenes = {}
-    for x in (folder / "scenes.jsonl").read_text().splitlines():
-        if x.strip():
-            s = json.loads(x)
-            scenes[s["image"]] = s
+    scenes = {s["image"]: s for s in _scenes(folder)}
     rows = _scene_pairs(folder)
     rows = rows[start : start + limit] if limit else rows[start:]
     refs, cands, groups = [], [], []
@@ -1140,14 +1143,9 @@ def train_verifier(items: dict, steps: int, batch: int = 32, lr: float = 2e-3, s
     rng = np.random.default_rng(seed)
     net = init or VerifyNet()
     model = _Trained(net, compute_dtype(precision))
-    groups = items["group"].numpy()
-    n = len(groups)
-    held = rng.choice(n, max(1, int(n * val_share)), replace=False) if n > 1 else np.zeros(0, int)
-    is_val = np.zeros(n, bool)
-    is_val[held] = True
-    val, tr = np.nonzero(is_val)[0], np.nonzero(~is_val)[0]
-    if not len(tr):
-        tr = val
+    n = len(items["refs"])
+    # Each item is one pair; a single pair is trained on and not held out.
+    val, tr = _held_out(rng, np.arange(n), val_share) if n > 1 else (np.zeros(0, int), np.arange(n))
     refs, cands = items["refs"], items["cands"]
     C = cands.shape[1]
     b = min(batch, len(tr))
