@@ -110,6 +110,12 @@ def test_verifier_learns_which_candidate_is_the_reference():
     best = max(v["top1"] for v in log["val"])
     assert best >= 0.8, log["val"]  # chance: 0.25
     assert log["pairs"] == {"train": 80, "val": 20}
+    # `--init`: training goes on from the given network (in place), not from a fresh one, which
+    # would sit near chance after three steps at this rate.
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    again, log2 = train_verifier(items, steps=3, batch=16, lr=1e-5, val_share=0.2, precision="fp32", init=net)
+    assert again is net and log2["val"][-1]["top1"] >= 0.8, log2["val"]
+    assert any(not torch.equal(before[k], v) for k, v in net.state_dict().items())
 
 
 def test_augmentation_keeps_the_box_channel_binary(rng):
