@@ -140,6 +140,14 @@ def _warmup(steps: int) -> float:
     return min(0.5, max(0.05, 2.5 / max(steps, 1)))
 
 
+def _one_cycle(module: torch.nn.Module, lr: float, steps: int):
+    """The optimiser every part here trains with: AdamW (weight decay 1e-4) and a one-cycle
+    schedule peaking at ``lr`` over ``steps`` (:func:`_warmup`)."""
+    opt = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    return opt, sched
+
+
 def head_loss(out: torch.Tensor, targets: list[dict]) -> tuple[torch.Tensor, dict]:
     """CenterNet losses on a batch: ``out`` ``(B, 6, h, w)``, one target dict per item."""
     B = out.shape[0]
@@ -183,8 +191,7 @@ def train_head(cache: dict, steps: int, batch: int = 16, lr: float = 2e-3, seed:
     perm = rng.permutation(n)
     n_val = max(1, int(n * val_share))
     val_idx, tr_idx = perm[:n_val], perm[n_val:]
-    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    opt, sched = _one_cycle(head, lr, steps)
     log = {"train": [], "val": []}
 
     def evaluate():
@@ -680,8 +687,7 @@ def train_appearance(items: list[dict], steps: int, batch: int = 32, lr: float =
     perm = rng.permutation(len(items))
     n_val = max(1, int(len(items) * val_share))
     val, tr = [items[i] for i in perm[:n_val]], [items[i] for i in perm[n_val:]]
-    opt = torch.optim.AdamW(app.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    opt, sched = _one_cycle(app, lr, steps)
     log: dict = {"train": [], "val": []}
     t0 = time.perf_counter()
 
@@ -806,8 +812,7 @@ def train_target_head(det: LiteDetector, items: list[dict], inputs: torch.Tensor
             colour = torch.stack([items[i]["colour"] for i in idx]).float()
             return target_inputs(inp, out, det.appearance(inp), emb, best, colour)
 
-    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    opt, sched = _one_cycle(head, lr, steps)
     log: dict = {"train": [], "val": []}
 
     def evaluate() -> dict:
@@ -934,8 +939,7 @@ def train_refine_head(items: dict, steps: int, batch: int = 64, lr: float = 1e-3
     val, tr = _held_out(rng, groups, val_share)
     X, D, ON, IOU = items["x"], items["deltas"], items["on"], items["iou"]
     REG = IOU >= reg_iou
-    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    opt, sched = _one_cycle(head, lr, steps)
     log: dict = {"train": [], "val": []}
 
     def evaluate() -> dict:
@@ -1149,8 +1153,7 @@ def train_verifier(items: dict, steps: int, batch: int = 32, lr: float = 2e-3, s
     refs, cands = items["refs"], items["cands"]
     C = cands.shape[1]
     b = min(batch, len(tr))
-    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=_warmup(steps))
+    opt, sched = _one_cycle(net, lr, steps)
     log: dict = {"train": [], "val": []}
 
     def evaluate() -> dict:
