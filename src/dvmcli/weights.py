@@ -16,7 +16,8 @@ import torch
 
 from dvmcli.errors import WeightsError
 
-__all__ = ["ResolvedWeights", "bundled_weights", "load_state_dict", "resolve_weights", "weights_dirs"]
+__all__ = ["ResolvedWeights", "bundled_weights", "load_state_dict", "resolve_weights", "state_part",
+           "weights_dirs"]  # fmt: skip
 
 SUFFIXES = (".safetensors", ".pt", ".pth", ".ckpt", ".bin")
 
@@ -110,3 +111,9 @@ def load_state_dict(path: str | os.PathLike, entry: str | None = None) -> dict[s
     if not isinstance(obj, dict):
         raise WeightsError(f"{p}: expected a state dict, got {type(obj).__name__}")
     return {k: v for k, v in obj.items() if isinstance(v, torch.Tensor)}
+
+
+def state_part(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    """The entries of ``state`` whose keys start with ``prefix`` (``"refine."``), the prefix
+    removed: one part of a file that holds several."""
+    return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}

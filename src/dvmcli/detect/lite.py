@@ -230,11 +230,9 @@ def detector_parts(state: dict[str, torch.Tensor]):
     """A lite-detector weights file's parts, by key prefix: the proposal head's state dict
     (``head.``), the appearance and target heads built and loaded (``app.``, ``tgt.``; None where
     the file has none) and the rankers (``rank.``)."""
+    from dvmcli.weights import state_part
 
-    def part(prefix: str) -> dict[str, torch.Tensor]:
-        return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
-
-    app_state, tgt_state = part("app."), part("tgt.")
+    app_state, tgt_state = state_part(state, "app."), state_part(state, "tgt.")
     app = tgt = None
     if app_state:
         app = AppearanceHead(dim=int(app_state["net.4.weight"].shape[0]))
@@ -242,7 +240,7 @@ def detector_parts(state: dict[str, torch.Tensor]):
     if tgt_state:
         tgt = TargetHead(width=int(tgt_state["out.weight"].shape[1]))
         tgt.load_state_dict(tgt_state)
-    return part("head."), app, tgt, part("rank.")
+    return state_part(state, "head."), app, tgt, state_part(state, "rank.")
 
 
 def pool_embedding(emb: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

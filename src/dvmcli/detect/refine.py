@@ -174,13 +174,15 @@ def refine_loss(y: torch.Tensor, deltas: torch.Tensor, on: torch.Tensor,
 def refine_parts(state: dict[str, torch.Tensor]) -> tuple[RefineHead | None, dict[str, torch.Tensor]]:
     """A lite-detector weights file's second stage: the refinement head (``refine.``, built and
     loaded; None where the file has none) and the fusion of the two stages' scores (``fuse.``)."""
-    sub = {k[len("refine.") :]: v for k, v in state.items() if k.startswith("refine.")}
+    from dvmcli.weights import state_part
+
+    sub = state_part(state, "refine.")
     head = None
     if sub:
         head = RefineHead(width=int(sub["body.0.weight"].shape[0]), hidden=int(sub["fc.1.weight"].shape[0]))
         head.load_state_dict(sub)
         head.eval()
-    return head, {k[len("fuse.") :]: v for k, v in state.items() if k.startswith("fuse.")}
+    return head, state_part(state, "fuse.")
 
 
 def _logit(p: np.ndarray) -> np.ndarray:

@@ -118,7 +118,9 @@ def verify_similarity(net: VerifyNet, reference: np.ndarray, reference_box, imag
 
 def verify_parts(state: dict[str, torch.Tensor]) -> VerifyNet | None:
     """A lite-detector weights file's verifier (``verify.``, built and loaded), or None."""
-    sub = {k[len("verify.") :]: v for k, v in state.items() if k.startswith("verify.")}
+    from dvmcli.weights import state_part
+
+    sub = state_part(state, "verify.")
     if not sub:
         return None
     convs = sorted((k for k in sub if k.startswith("body.") and k.endswith(".weight") and sub[k].ndim == 4),

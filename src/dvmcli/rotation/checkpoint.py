@@ -11,7 +11,7 @@ import torch
 
 from dvmcli.errors import WeightsError
 from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, config_from_dict
-from dvmcli.weights import load_state_dict, resolve_weights
+from dvmcli.weights import load_state_dict, resolve_weights, state_part
 
 __all__ = ["load_model", "load_official_state_dict", "save_model"]
 
@@ -30,7 +30,7 @@ _BRANCH_OUTPUTS = ("attn.proj.", "cross_attn.proj.", "mlp.fc2.")
 
 def _strip(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     if any(k.startswith("model.") for k in sd):
-        sd = {k[len("model.") :]: v for k, v in sd.items() if k.startswith("model.")}
+        sd = state_part(sd, "model.")
     return {k: v for k, v in sd.items() if not _UNUSED.match(k)}
 
 
