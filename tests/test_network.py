@@ -17,7 +17,7 @@ import torch
 from dvmcli.errors import WeightsError
 from dvmcli.rotation.checkpoint import load_model, load_official_state_dict, save_model
 from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, dvmnet_loss, normalise_images
-from dvmcli.weights import load_state_dict, resolve_weights
+from dvmcli.weights import load_state_dict, resolve_weights, state_part, with_prefix
 
 from .conftest import shared_or_skip
 
@@ -278,6 +278,22 @@ def test_weights_resolver(tmp_path):
     plain = tmp_path / "plain.pt"
     torch.save({"state_dict": {"a": torch.ones(2)}, "epoch": 3}, plain)
     assert list(load_state_dict(plain)) == ["a"]
+
+
+def test_prefixed_parts_round_trip():
+    """Several modules in one file, by key prefix: writing (with_prefix) and reading (state_part)
+    are inverses, and a prefix that is a stem of another's (tgt. / tgt2.) takes only its own."""
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(3, 2), torch.nn.Conv2d(2, 4, 3)
+    fusion = {"w": torch.arange(3.0)}
+    state = {**with_prefix(a, "tgt."), **with_prefix(b, "tgt2."), **with_prefix(fusion, "fuse.")}
+    assert sorted(state) == ["fuse.w", "tgt.bias", "tgt.weight", "tgt2.bias", "tgt2.weight"]
+    assert all(v.is_contiguous() and not v.requires_grad for v in state.values())
+    back = torch.nn.Linear(3, 2)
+    back.load_state_dict(state_part(state, "tgt."))
+    assert torch.equal(back.weight, a.weight)
+    assert torch.equal(state_part(state, "fuse.")["w"], fusion["w"])
+    assert state_part(state, "verify.") == {}
 
 
 def test_dvmnet_backend_on_an_example(tmp_path):

@@ -59,7 +59,7 @@ def estimation_options(f):
             "--second-stage",
             type=click.IntRange(0),
             help="Lite detector: its best proposals that the second stage refines on a zoomed crop, "
-            "verifies and re-ranks (default 6; 0: off).",
+            "verifies and re-ranks (default 7; 0: off).",
         ),
         click.option(
             "--detect-ref",

@@ -17,7 +17,7 @@ import torch
 from dvmcli.errors import WeightsError
 
 __all__ = ["ResolvedWeights", "bundled_weights", "load_state_dict", "resolve_weights", "state_part",
-           "weights_dirs"]  # fmt: skip
+           "weights_dirs", "with_prefix"]  # fmt: skip
 
 SUFFIXES = (".safetensors", ".pt", ".pth", ".ckpt", ".bin")
 
@@ -117,3 +117,10 @@ def state_part(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.T
     """The entries of ``state`` whose keys start with ``prefix`` (``"refine."``), the prefix
     removed: one part of a file that holds several."""
     return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+
+
+def with_prefix(part: torch.nn.Module | dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    """The inverse of :func:`state_part`: a module's state dict (or a dict of tensors) with
+    ``prefix`` put before each key, detached and contiguous, as safetensors writes them."""
+    state = part.state_dict() if isinstance(part, torch.nn.Module) else part
+    return {prefix + k: v.detach().contiguous() for k, v in state.items()}

@@ -87,11 +87,12 @@ class LiteConfig:
     # The second stage (dvmcli.detect.refine): the first stage's best proposals re-examined on a
     # zoomed crop, their boxes corrected, their scores fused (and, for more than one, re-ranked).
     # 0: off. It needs a reference, a refinement head in the weights, and a ranking that reads the
-    # reference ("both" or "reference"). 6: with the verifier (dvmcli.detect.verify) trained on five
-    # folders of scenes, re-ranking the best 6 finds the most targets on held-out training-split
-    # scenes (2, 3, 4, 5, 6 compared, the fusion fitted for each; the first verifier found 3 as good
-    # as 6); without a verifier, re-ranking found no more than the best 1 alone.
-    second_stage: int = 6
+    # reference ("both" or "reference"). 7: with the verifier (dvmcli.detect.verify) trained on five
+    # folders of scenes, re-ranking the best 7 finds the most targets on the held-out training-split
+    # scenes whose objects no trained part saw (1-10, 12, 14, 16 and 20 compared, the fusion fitted
+    # for each; deeper lists bring more confusers than targets); without a verifier, re-ranking
+    # found no more than the best 1 alone.
+    second_stage: int = 7
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
     target_proposals: int = 6  # the target head's best peaks added as proposals (0: none; needs a reference)
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is

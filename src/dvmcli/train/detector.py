@@ -433,7 +433,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
 
     from dvmcli.detect.refine import refine_parts
     from dvmcli.detect.verify import verify_parts
-    from dvmcli.weights import load_state_dict, resolve_weights
+    from dvmcli.weights import load_state_dict, resolve_weights, with_prefix
 
     if not folders:
         raise ValueError("no scene folders given")
@@ -554,17 +554,12 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
             Xf.append(xf)
             yf.append(lab)
         fusion = fit_fusion(np.concatenate(Xf), np.concatenate(yf))
-    state = {"head." + k: v.detach().contiguous() for k, v in head.state_dict().items()}
-    if app is not None:
-        state.update({"app." + k: v.detach().contiguous() for k, v in app.state_dict().items()})
-    if tgt is not None:
-        state.update({"tgt." + k: v.detach().contiguous() for k, v in tgt.state_dict().items()})
-    state.update({"rank." + k: v for k, v in rankers.items()})
-    if refiner is not None:
-        state.update({"refine." + k: v.detach().contiguous() for k, v in refiner.state_dict().items()})
-        state.update({"fuse." + k: v for k, v in fusion.items()})
-    if verifier is not None:
-        state.update({"verify." + k: v.detach().contiguous() for k, v in verifier.state_dict().items()})
+    parts = {"head.": head, "app.": app, "tgt.": tgt, "rank.": rankers, "refine.": refiner,
+             "fuse.": fusion if refiner is not None else None, "verify.": verifier}  # fmt: skip
+    state = {}
+    for prefix, part in parts.items():
+        if part is not None:
+            state.update(with_prefix(part, prefix))
     summary = {
         "model": "lite-detector", "folders": [str(f) for f in folders], "init": init,
         "head_steps": log.get("steps", 0), "head_best_step": log.get("best_step"),
