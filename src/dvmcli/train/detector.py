@@ -554,10 +554,11 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
             Xf.append(xf)
             yf.append(lab)
         fusion = fit_fusion(np.concatenate(Xf), np.concatenate(yf))
-    parts = {"head.": head, "app.": app, "tgt.": tgt, "rank.": rankers, "refine.": refiner,
-             "fuse.": fusion if refiner is not None else None, "verify.": verifier}  # fmt: skip
+    # Parts the run has none of are None (fusion is {} without a refinement head): left out.
+    file_parts = {"head.": head, "app.": app, "tgt.": tgt, "rank.": rankers, "refine.": refiner,
+                  "fuse.": fusion, "verify.": verifier}  # fmt: skip
     state = {}
-    for prefix, part in parts.items():
+    for prefix, part in file_parts.items():
         if part is not None:
             state.update(with_prefix(part, prefix))
     summary = {
