@@ -89,9 +89,9 @@ class LiteConfig:
     # 0: off. It needs a reference, a refinement head in the weights, and a ranking that reads the
     # reference ("both" or "reference"). 7: with the verifier (dvmcli.detect.verify) trained on five
     # folders of scenes, re-ranking the best 7 finds the most targets on the held-out training-split
-    # scenes whose objects no trained part saw (1-10, 12, 14, 16 and 20 compared, the fusion fitted
-    # for each; deeper lists bring more confusers than targets); without a verifier, re-ranking
-    # found no more than the best 1 alone.
+    # scenes whose objects no trained part saw (3, 6, 7, 8, 10, 14 and 20 compared there, the fusion
+    # fitted for each; deeper lists bring in as many confusers as targets); without a verifier,
+    # re-ranking found no more than the best 1 alone.
     second_stage: int = 7
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
     target_proposals: int = 6  # the target head's best peaks added as proposals (0: none; needs a reference)
