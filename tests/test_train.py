@@ -223,4 +223,63 @@ def test_pretext_stage_trains_the_encoder_only(tmp_path, data):
     with pytest.raises(ValueError, match="token_weight"):
         train(TrainConfig(data=(str(data),), out=str(tmp_path / "x"), model_overrides=SMALL, pretext=True))
     r = CliRunner().invoke(cli, ["train", "--data", str(data), "--out", str(tmp_path / "y"), "--pretext"])
-    assert r.exit_code == 2 and "--token-weight" in r.stderr
+    assert r.exit_code == 2 and "--token-weight" in r.stderr and "--completion-weight" in r.stderr
+
+
+def test_completion_pretext_trains_the_encoder_and_resumes_its_head(tmp_path, data):
+    from dvmcli.rotation.network import DVMNet
+
+    base = {"data": (str(data),), "model_overrides": SMALL}
+    cfg = TrainConfig(data=(str(data),), out=str(tmp_path / "croco"), model_overrides=SMALL, steps=2,
+                      batch=2, log_every=1, warmup=1, completion_weight=1.0, pretext=True,
+                      ckpt_every=1)  # fmt: skip
+    s = train(cfg)
+    log = [json.loads(x) for x in (tmp_path / "croco" / "log.jsonl").read_text().splitlines()]
+    assert all(r["completion"] > 0 and "token" not in r and "err_deg" not in r for r in log)
+    assert (
+        "cross-view completion (0.9 of the query masked)"
+        in (tmp_path / "croco" / "model_card.md").read_text()
+    )
+    trained = s["model"]
+    torch.manual_seed(cfg.seed)
+    fresh = DVMNet(trained.cfg)
+    assert not torch.equal(trained.backbone.patch_embed.proj.weight, fresh.backbone.patch_embed.proj.weight)
+    assert torch.equal(trained.prediction_head[1].weight, fresh.prediction_head[1].weight)
+    # The head is in the checkpoint (not in the network's weights) and a resume goes on from it.
+    st = torch.load(tmp_path / "croco" / "last.pt", weights_only=True)
+    assert set(st["completion"]) == {
+        "mask_token",
+        "head.0.weight",
+        "head.0.bias",
+        "head.1.weight",
+        "head.1.bias",
+    }
+    from safetensors.torch import load_file
+
+    assert not any("mask_token" in k for k in load_file(tmp_path / "croco" / "model.safetensors"))
+    assert train(TrainConfig(**{**cfg.__dict__, "steps": 3}))["steps"] == 3
+    # A run folder without the head cannot resume as a completion run.
+    train(TrainConfig(data=(str(data),), out=str(tmp_path / "tok"), model_overrides=SMALL, steps=1, batch=2,
+                      token_weight=1.0, pretext=True, surface_points=32))  # fmt: skip
+    with pytest.raises(ValueError, match="no completion head"):
+        train(TrainConfig(**base, out=str(tmp_path / "tok"), steps=2, completion_weight=1.0, pretext=True))
+    with pytest.raises(ValueError, match="pretext loss"):
+        train(TrainConfig(**base, out=str(tmp_path / "x"), completion_weight=1.0))
+    with pytest.raises(ValueError, match="mask ratio"):
+        train(
+            TrainConfig(**base, out=str(tmp_path / "x2"), pretext=True, completion_weight=1, mask_ratio=0.999)
+        )
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--completion-weight", "1"], "--pretext"),
+        (["--pretext", "--completion-weight", "1", "--mask-ratio", "0.999"], "masks none or all"),
+        (["--pretext", "--completion-weight", "1", "--mask-ratio", "1.5"], "--mask-ratio"),
+    ],
+)
+def test_train_cli_rejects_bad_completion_settings(tmp_path, data, args, message):
+    r = CliRunner().invoke(cli, ["train", "--data", str(data), "--out", str(tmp_path / "z"), *args])
+    assert r.exit_code == 2 and message in r.stderr
+    assert not (tmp_path / "z" / "last.pt").exists()

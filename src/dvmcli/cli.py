@@ -654,7 +654,11 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
 @click.option("--token-weight", type=float, default=None,
               help="Weight of 2-D token matching of co-visible surface points.")  # fmt: skip
 @click.option("--pretext", is_flag=True, default=None,
-              help="First stage: train only encoder + cross-attention on token matching.")  # fmt: skip
+              help="First stage: encoder + cross-attention only (token, completion losses).")  # fmt: skip
+@click.option("--completion-weight", type=click.FloatRange(0), default=None,
+              help="With --pretext: weight of CroCo's masked cross-view completion.")  # fmt: skip
+@click.option("--mask-ratio", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=None,
+              help="Share of the query's tokens masked for completion (default 0.9).")  # fmt: skip
 @click.option("--curriculum", nargs=2, type=(float, int), default=None, metavar="START_DEG STEPS",
               help="Grow the cap on pair rotation from START_DEG to 180 over STEPS.")  # fmt: skip
 @click.option("--roll-prob", type=float, default=None, help="Chance of rolling the query crop in-plane.")
@@ -662,7 +666,7 @@ def synth(out_dir, split, objects, views, pairs_per_object, size, scenes, seed, 
               help="Anneal the assignment temperature from START to the model's over STEPS.")  # fmt: skip
 def train(config_file, data, val_data, out, model, overrides, init, grow, steps, batch, lr, seed, threads,
           time_limit_s, corr_weight, corr_kind, surface_weight, occupancy_weight, token_weight, pretext,
-          curriculum, roll_prob, temperature_anneal) -> None:  # fmt: skip
+          completion_weight, mask_ratio, curriculum, roll_prob, temperature_anneal) -> None:  # fmt: skip
     """Train the rotation network on `dvm synth` data (resumable; torchrun for DDP)."""
     import dataclasses
 
@@ -685,7 +689,8 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
              "batch": batch, "lr": lr, "seed": seed, "threads": threads, "time_limit_s": time_limit_s,
              "corr_weight": corr_weight, "corr_kind": corr_kind, "roll_prob": roll_prob,
              "surface_weight": surface_weight, "occupancy_weight": occupancy_weight,
-             "token_weight": token_weight, "pretext": pretext}  # fmt: skip
+             "token_weight": token_weight, "pretext": pretext, "completion_weight": completion_weight,
+             "mask_ratio": mask_ratio}  # fmt: skip
     if curriculum is not None:
         flags["curriculum_start_deg"], flags["curriculum_steps"] = curriculum
     if temperature_anneal is not None:
@@ -710,8 +715,15 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
         raise InputError(f"unknown model {cfg.model!r}; valid names: {', '.join(sorted(CONFIGS))}")
     if cfg.corr_kind not in ("ce", "l2"):
         raise InputError(f"unknown corr_kind {cfg.corr_kind!r}; valid: ce, l2")
-    if cfg.pretext and cfg.token_weight <= 0:
-        raise InputError("--pretext trains on token matching alone: give --token-weight > 0")
+    if cfg.pretext and cfg.token_weight <= 0 and cfg.completion_weight <= 0:
+        raise InputError("--pretext trains on token matching or completion: give --token-weight > 0 "
+                         "or --completion-weight > 0")  # fmt: skip
+    if cfg.completion_weight > 0 and not cfg.pretext:
+        raise InputError("--completion-weight is a pretext loss: add --pretext")
+    n_tokens = (cfg.model_overrides.get("img_size", CONFIGS[cfg.model].img_size)
+                // cfg.model_overrides.get("patch_size", CONFIGS[cfg.model].patch_size)) ** 2  # fmt: skip
+    if cfg.completion_weight > 0 and not 0 < round(cfg.mask_ratio * n_tokens) < n_tokens:
+        raise InputError(f"--mask-ratio {cfg.mask_ratio} masks none or all of the {n_tokens} query tokens")
     if cfg.grow and not cfg.init:
         raise InputError("--grow deepens the model given by --init: give --init WEIGHTS")
     with _progress() as progress:
@@ -721,6 +733,8 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
             extra = f" val {rec['val']['mean_deg']:.1f} deg" if "val" in rec else ""
             if "token_top1" in rec:
                 extra += f" token top-1 {rec['token_top1']:.2f}"
+            if "completion" in rec:
+                extra += f" completion {rec['completion']:.3f}"
             desc = f"loss {rec['loss']:.3f} {rec['pairs_per_s']:.0f} pairs/s{extra}"
             progress.update(task, completed=step, description=desc)
 

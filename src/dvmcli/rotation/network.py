@@ -331,8 +331,16 @@ class Encoder(nn.Module):
         )
         self.enc_norm = nn.LayerNorm(cfg.enc_dim, eps=1e-6)
 
-    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
+    def forward(
+        self, x: Tensor, pos: Tensor, mask: Tensor | None = None, mask_token: Tensor | None = None
+    ) -> Tensor:
+        """``(B, 3, S, S)`` -> tokens ``(B, N, enc_dim)``. ``mask`` ``(B, N)`` bool: those
+        tokens' embeddings are replaced by ``mask_token`` ``(enc_dim,)`` before the blocks
+        (the cross-view completion pretext, SimMIM-style: every position stays, so RoPE's
+        positions are the same for every sample)."""
         x = self.patch_embed(x)
+        if mask is not None:
+            x = torch.where(mask[..., None], mask_token.to(x.dtype).expand_as(x), x)
         for blk in self.enc_blocks:
             x = blk(x, pos)
         return self.enc_norm(x)
@@ -421,11 +429,15 @@ class DVMNet(nn.Module):
             return px[:, :, :, -1, 3].mean(-1)
         return px[..., 3].mean(dim=(-1, -2))
 
-    def encode(self, ref: Tensor, query: Tensor) -> tuple[Tensor, Tensor]:
+    def encode(
+        self, ref: Tensor, query: Tensor, query_mask: Tensor | None = None, mask_token: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Encoder and cross-attention: tokens ``(B, N, enc_dim)`` of each view
-        (token ``row * n + col``), each having attended to the other view."""
+        (token ``row * n + col``), each having attended to the other view.
+        ``query_mask`` ``(B, N)`` bool and ``mask_token`` ``(enc_dim,)``: the query's
+        masked tokens enter the encoder as the mask token (training's completion pretext)."""
         enc_src = self.backbone(ref, self.pos)
-        enc_tgt = self.backbone(query, self.pos)
+        enc_tgt = self.backbone(query, self.pos, query_mask, mask_token)
         src, tgt = enc_src, enc_tgt
         for blk in self.cross_att_blocks_src:
             src = blk(src, enc_tgt, self.pos, self.pos)

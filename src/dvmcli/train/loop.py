@@ -25,6 +25,7 @@ from dvmcli.rotation.network import (
     token_match_loss,
 )
 from dvmcli.train.data import PairSampler, ViewSet
+from dvmcli.train.pretext import CrossViewCompletion, completion_loss, random_token_mask
 from dvmcli.weights import load_state_dict
 
 __all__ = ["TrainConfig", "evaluate_sampler", "train"]
@@ -53,7 +54,9 @@ class TrainConfig:
     occupancy_weight: float = 0.0  # weight of objectness vs voxels the surface crosses (not in the paper)
     token_weight: float = 0.0  # weight of 2-D token matching of co-visible surface points (not in the paper)
     surface_points: int = 256  # surface samples per pair for those three losses
-    pretext: bool = False  # a first stage: train encoder + cross-attention on token matching alone
+    pretext: bool = False  # a first stage: only encoder + cross-attention train (token, completion)
+    completion_weight: float = 0.0  # pretext only: CroCo's masked cross-view completion (train.pretext)
+    mask_ratio: float = 0.9  # share of the query's tokens masked for completion (CroCo's 0.9)
     curriculum_start_deg: float = 180.0  # cap on pair rotation at step 0 (180: no curriculum)
     curriculum_steps: int = 0  # steps over which the cap grows linearly to 180 degrees
     roll_prob: float = 0.0  # chance of an in-plane roll of the query crop (augmentation)
@@ -138,8 +141,11 @@ def _plot(log: list[dict], path: Path) -> None:
 
 
 def _losses_text(cfg: TrainConfig) -> str:
-    if cfg.pretext:  # only token matching trains in this stage
-        return f"{cfg.token_weight} x token matching only (pretext stage: encoder + cross-attention)"
+    if cfg.pretext:  # only the encoder and cross-attention train in this stage
+        parts = [f"{w} x {name}" for w, name in ((cfg.token_weight, "token matching"),
+                 (cfg.completion_weight, f"cross-view completion ({cfg.mask_ratio:g} of the query masked)"))
+                 if w > 0]  # fmt: skip
+        return " + ".join(parts) + " only (pretext stage: encoder + cross-attention)"
     extra = [(cfg.corr_weight, f"voxel correspondence ({cfg.corr_kind})"),
              (cfg.surface_weight, "surface matching"), (cfg.occupancy_weight, "surface occupancy"),
              (cfg.token_weight, "token matching")]  # fmt: skip
@@ -172,12 +178,16 @@ def _model_card(cfg: TrainConfig, mcfg: DVMNetConfig, log: list[dict], step: int
     return "\n".join(lines) + "\n"
 
 
-def _save_ckpt(path: Path, model, opt, step: int, sampler: PairSampler, log: list[dict]) -> None:
+def _save_ckpt(
+    path: Path, model, opt, step: int, sampler: PairSampler, log: list[dict], completion=None
+) -> None:
     state = {
         "model": model.state_dict(), "optim": opt.state_dict(), "step": torch.tensor(step),
         "torch_rng": torch.get_rng_state(),
         "np_rng": json.dumps(sampler.rng.bit_generator.state),
     }  # fmt: skip
+    if completion is not None:  # the pretext's head: not in the network's weights, but resumed
+        state["completion"] = completion.state_dict()
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -185,14 +195,20 @@ def _save_ckpt(path: Path, model, opt, step: int, sampler: PairSampler, log: lis
 
 
 class _Encoder(torch.nn.Module):
-    """The network's encoder + cross-attention as a module (so DDP can wrap the pretext stage)."""
+    """The network's encoder + cross-attention, and the completion head if the pretext has
+    one, as one module (so DDP can wrap the pretext stage)."""
 
-    def __init__(self, model: DVMNet) -> None:
+    def __init__(self, model: DVMNet, completion: CrossViewCompletion | None = None) -> None:
         super().__init__()
         self.model = model
+        self.completion = completion
 
-    def forward(self, ref: torch.Tensor, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.encode(ref, query)
+    def forward(self, ref: torch.Tensor, query: torch.Tensor, query_mask: torch.Tensor | None = None):
+        """Tokens ``(B, N, enc_dim)`` of each view, and the predicted query patches
+        ``(B, N, p*p*3)`` where a mask is given (else None)."""
+        token = None if query_mask is None else self.completion.mask_token
+        src, tgt = self.model.encode(ref, query, query_mask, token)
+        return src, tgt, (None if query_mask is None else self.completion(tgt))
 
 
 def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = None) -> dict:
@@ -222,10 +238,17 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         load_official_state_dict(
             model, load_state_dict(resolve_weights(cfg.init).path), fresh=("reg_head.",), grow=cfg.grow
         )
+    if cfg.pretext and cfg.token_weight <= 0 and cfg.completion_weight <= 0:
+        raise ValueError("pretext training needs token_weight > 0 or completion_weight > 0 (its only losses)")
+    if cfg.completion_weight > 0 and not cfg.pretext:
+        raise ValueError("completion_weight is a pretext loss: set pretext=True")
+    completion = None
+    if cfg.completion_weight > 0:
+        random_token_mask(1, mcfg.grid**2, cfg.mask_ratio)  # ValueError: a ratio that masks none or all
+        completion = CrossViewCompletion(mcfg.enc_dim, mcfg.patch_size).to(device)
     model.to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    if cfg.pretext and cfg.token_weight <= 0:
-        raise ValueError("pretext training needs token_weight > 0 (token matching is its only loss)")
+    params = list(model.parameters()) + (list(completion.parameters()) if completion is not None else [])
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     use_surface = cfg.surface_weight > 0 or cfg.occupancy_weight > 0 or cfg.token_weight > 0
     n_surface = 4 * cfg.surface_points if use_surface else 0
     views = ViewSet.load([Path(d) for d in cfg.data], surface_points=n_surface)
@@ -241,13 +264,17 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     if ckpt.exists():
         st = torch.load(ckpt, map_location="cpu", weights_only=True)
         model.load_state_dict(st["model"])
+        if completion is not None:
+            if "completion" not in st:
+                raise ValueError(f"{ckpt} has no completion head to resume; use a new --out")
+            completion.load_state_dict(st["completion"])
         opt.load_state_dict(st["optim"])
         step = int(st["step"])
         torch.set_rng_state(st["torch_rng"])
         sampler.rng.bit_generator.state = json.loads(st["np_rng"])
         if (out / "log.jsonl").exists():
             log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines() if x.strip()]
-    net = _Encoder(model) if cfg.pretext else model
+    net = _Encoder(model, completion) if cfg.pretext else model
     if ddp:
         from torch.nn.parallel import DistributedDataParallel
 
@@ -274,9 +301,16 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         b = sampler.batch(cfg.batch)
         ref, query = normalise_images(b["ref"]).to(device), normalise_images(b["query"]).to(device)
         if cfg.pretext:
-            src, tgt = net(ref, query)
+            mask = None
+            if completion is not None:
+                mask = random_token_mask(ref.shape[0], mcfg.grid**2, cfg.mask_ratio).to(device)
+            src, tgt, pred = net(ref, query, mask)
             o = {"tokens_src": src, "tokens_tgt": tgt}
             loss, logs = torch.zeros((), device=device), {}
+            if pred is not None:
+                l_comp = completion_loss(pred, query, mask, mcfg.patch_size)
+                loss = loss + cfg.completion_weight * l_comp
+                logs["completion"] = float(l_comp.detach())
         else:
             o = net(ref, query)
             loss, logs = dvmnet_loss(
@@ -296,7 +330,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         opt.zero_grad(set_to_none=True)
         if torch.isfinite(loss):
             loss.backward()
-            gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             if torch.isfinite(gn):
                 opt.step()
         with torch.no_grad():
@@ -329,7 +363,7 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             over_time = bool(flag.item())
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps or over_time):
-            _save_ckpt(ckpt, model, opt, step, sampler, log)
+            _save_ckpt(ckpt, model, opt, step, sampler, log, completion)
             _plot(log, out / "loss.png")
             (out / "model_card.md").write_text(_model_card(cfg, mcfg, log, step, world))
             save_model(model, out / "model.safetensors", {"steps": str(step)})  # copies to the CPU
