@@ -106,7 +106,8 @@ def _square(colour, rng) -> np.ndarray:
 def test_verifier_learns_which_candidate_is_the_reference():
     torch.manual_seed(0)
     items = _toy_items(100)
-    net, log = train_verifier(items, steps=150, batch=16, lr=3e-3, val_share=0.2, precision="fp32")
+    # lr 3e-3 sometimes collapsed every embedding into one (seeds and CPUs differ); 1e-3 did not.
+    net, log = train_verifier(items, steps=150, batch=16, lr=1e-3, val_share=0.2, precision="fp32")
     best = max(v["top1"] for v in log["val"])
     assert best >= 0.8, log["val"]  # chance: 0.25
     assert log["pairs"] == {"train": 80, "val": 20}

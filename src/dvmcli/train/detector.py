@@ -1122,7 +1122,7 @@ def verifier_loss(emb: torch.Tensor, batch: int, tau: float = 0.1) -> tuple[torc
     other = (ref @ cand[:, 0].T / tau).masked_fill(torch.eye(batch, dtype=torch.bool), -1e4)
     logits = torch.cat([own, other], 1)
     loss = F.cross_entropy(logits, torch.zeros(batch, dtype=torch.long))
-    return loss, {"top1": float((own.argmax(1) == 0).float().mean())}
+    return loss, {"top1": float((own[:, 0] > own[:, 1:].amax(1)).float().mean())}  # ties are misses
 
 
 def train_verifier(items: dict, steps: int, batch: int = 32, lr: float = 2e-3, seed: int = 0,
@@ -1160,7 +1160,10 @@ def train_verifier(items: dict, steps: int, batch: int = 32, lr: float = 2e-3, s
                 idx = val[a : a + 64]
                 er = net(verify_tensor(refs[idx]))
                 ec = net(verify_tensor(cands[idx].flatten(0, 1))).view(len(idx), C, -1)
-                hits.append(((ec * er[:, None]).sum(-1).argmax(1) == 0).float())
+                sim = (ec * er[:, None]).sum(-1)
+                # Strictly closest: a collapsed network (every embedding alike) ties, and
+                # argmax would count every tie as a hit on candidate 0, the target.
+                hits.append((sim[:, 0] > sim[:, 1:].amax(1)).float())
         model.train()
         return {"top1": float(torch.cat(hits).mean()) if hits else 0.0}
 
