@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dvmcli.rotation.network import CONFIGS, DVMNet
-from dvmcli.train.pretext import CrossViewCompletion, completion_loss, patchify, random_token_mask
+from dvmcli.rotation.network import CONFIGS, DVMNet, patchify
+from dvmcli.train.pretext import CrossViewCompletion, completion_loss, random_token_mask
 
 
 def test_mask_has_exactly_the_share_asked_and_is_seeded():

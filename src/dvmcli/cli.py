@@ -720,10 +720,15 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
                          "or --completion-weight > 0")  # fmt: skip
     if cfg.completion_weight > 0 and not cfg.pretext:
         raise InputError("--completion-weight is a pretext loss: add --pretext")
-    n_tokens = (cfg.model_overrides.get("img_size", CONFIGS[cfg.model].img_size)
-                // cfg.model_overrides.get("patch_size", CONFIGS[cfg.model].patch_size)) ** 2  # fmt: skip
-    if cfg.completion_weight > 0 and not 0 < round(cfg.mask_ratio * n_tokens) < n_tokens:
-        raise InputError(f"--mask-ratio {cfg.mask_ratio} masks none or all of the {n_tokens} query tokens")
+    if cfg.completion_weight > 0:
+        from dvmcli.train.pretext import masked_count
+
+        try:
+            masked_count(
+                cfg.mask_ratio, dataclasses.replace(CONFIGS[cfg.model], **cfg.model_overrides).grid ** 2
+            )
+        except ValueError as exc:
+            raise InputError(f"--mask-ratio: {exc}") from None
     if cfg.grow and not cfg.init:
         raise InputError("--grow deepens the model given by --init: give --init WEIGHTS")
     with _progress() as progress:

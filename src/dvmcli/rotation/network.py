@@ -39,6 +39,7 @@ __all__ = [
     "DVMNetConfig",
     "ModelOutput",
     "dvmnet_loss",
+    "patchify",
     "surface_loss",
     "token_match_loss",
     "voxel_grid",
@@ -545,15 +546,8 @@ def dvmnet_loss(
     if target_src is not None and ae_weight > 0:
         l_ae = 0.0
         for pred, tgt in ((out["pred_src"], target_src), (out["pred_tgt"], target_tgt)):
-            B, _, S, _ = tgt.shape
-            n = S // patch
-            # (B, N, p, p, 4) <- (B, 4, n p, n p)
-            t = (
-                tgt.reshape(B, 4, n, patch, n, patch)
-                .permute(0, 2, 4, 3, 5, 1)
-                .reshape(B, n * n, patch, patch, 4)
-            )
-            p = pred.reshape(B, n * n, patch, patch, 4)
+            t = patchify(tgt, patch).unflatten(-1, (patch, patch, 4))  # (B, N, p, p, 4)
+            p = pred.reshape(t.shape)
             l_ae = l_ae + F.mse_loss(p[..., :3], t[..., :3])
             l_ae = l_ae + F.binary_cross_entropy_with_logits(p[..., 3], t[..., 3])
         logs["ae"] = float(l_ae.detach())
@@ -658,6 +652,16 @@ def config_from_dict(d: dict) -> DVMNetConfig:
     """A config from a (possibly partial) dict, starting from ``croco-b``'s fields."""
     known = set(asdict(CONFIGS["croco-b"]))
     return replace(CONFIGS["croco-b"], **{k: v for k, v in d.items() if k in known})
+
+
+def patchify(images: Tensor, patch: int) -> Tensor:
+    """``(B, C, n p, n p)`` -> ``(B, n*n, p*p*C)``: token ``row * n + col`` holds its patch's
+    pixels in (row, col, channel) order, the token order of the encoder and the decoder's output."""
+    B, C, H, W = images.shape
+    if H != W or H % patch:
+        raise ValueError(f"images of {H}x{W} px do not split into {patch}-px patches")
+    n = H // patch
+    return images.reshape(B, C, n, patch, n, patch).permute(0, 2, 4, 3, 5, 1).reshape(B, n * n, -1)
 
 
 def normalise_images(x: Tensor) -> Tensor:

@@ -1113,6 +1113,13 @@ def _augment(rng: np.random.Generator, crops: torch.Tensor) -> torch.Tensor:
     return standardise(x.contiguous())
 
 
+def _target_closest(sim: torch.Tensor) -> torch.Tensor:
+    """``(B, C)`` similarities, the target first -> ``(B,)`` float, 1 where the target is strictly
+    the closest. Ties are misses: a collapsed network (every embedding alike) ties everywhere,
+    and argmax would count each tie as a hit on candidate 0, the target."""
+    return (sim[:, 0] > sim[:, 1:].amax(1)).float()
+
+
 def verifier_loss(emb: torch.Tensor, batch: int, tau: float = 0.1) -> tuple[torch.Tensor, dict]:
     """InfoNCE of each reference against its own candidates (the first is the target) and the
     other references' targets. ``emb``: ``(batch + batch * C, D)`` unit embeddings, the
@@ -1122,7 +1129,7 @@ def verifier_loss(emb: torch.Tensor, batch: int, tau: float = 0.1) -> tuple[torc
     other = (ref @ cand[:, 0].T / tau).masked_fill(torch.eye(batch, dtype=torch.bool), -1e4)
     logits = torch.cat([own, other], 1)
     loss = F.cross_entropy(logits, torch.zeros(batch, dtype=torch.long))
-    return loss, {"top1": float((own[:, 0] > own[:, 1:].amax(1)).float().mean())}  # ties are misses
+    return loss, {"top1": float(_target_closest(own).mean())}
 
 
 def train_verifier(items: dict, steps: int, batch: int = 32, lr: float = 2e-3, seed: int = 0,
@@ -1160,10 +1167,7 @@ def train_verifier(items: dict, steps: int, batch: int = 32, lr: float = 2e-3, s
                 idx = val[a : a + 64]
                 er = net(verify_tensor(refs[idx]))
                 ec = net(verify_tensor(cands[idx].flatten(0, 1))).view(len(idx), C, -1)
-                sim = (ec * er[:, None]).sum(-1)
-                # Strictly closest: a collapsed network (every embedding alike) ties, and
-                # argmax would count every tie as a hit on candidate 0, the target.
-                hits.append((sim[:, 0] > sim[:, 1:].amax(1)).float())
+                hits.append(_target_closest((ec * er[:, None]).sum(-1)))
         model.train()
         return {"top1": float(torch.cat(hits).mean()) if hits else 0.0}
 

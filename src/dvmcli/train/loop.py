@@ -25,7 +25,7 @@ from dvmcli.rotation.network import (
     token_match_loss,
 )
 from dvmcli.train.data import PairSampler, ViewSet
-from dvmcli.train.pretext import CrossViewCompletion, completion_loss, random_token_mask
+from dvmcli.train.pretext import CrossViewCompletion, completion_loss, masked_count, random_token_mask
 from dvmcli.weights import load_state_dict
 
 __all__ = ["TrainConfig", "evaluate_sampler", "train"]
@@ -228,6 +228,12 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
     )
     torch.manual_seed(cfg.seed + rank)
     mcfg: DVMNetConfig = replace(CONFIGS[cfg.model], **cfg.model_overrides)
+    if cfg.pretext and cfg.token_weight <= 0 and cfg.completion_weight <= 0:
+        raise ValueError("pretext training needs token_weight > 0 or completion_weight > 0 (its only losses)")
+    if cfg.completion_weight > 0 and not cfg.pretext:
+        raise ValueError("completion_weight is a pretext loss: set pretext=True")
+    if cfg.completion_weight > 0:
+        masked_count(cfg.mask_ratio, mcfg.grid**2)  # ValueError: a ratio that masks none or all
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     model = DVMNet(mcfg)
@@ -238,13 +244,8 @@ def train(cfg: TrainConfig, progress: Callable[[int, int, dict], None] | None = 
         load_official_state_dict(
             model, load_state_dict(resolve_weights(cfg.init).path), fresh=("reg_head.",), grow=cfg.grow
         )
-    if cfg.pretext and cfg.token_weight <= 0 and cfg.completion_weight <= 0:
-        raise ValueError("pretext training needs token_weight > 0 or completion_weight > 0 (its only losses)")
-    if cfg.completion_weight > 0 and not cfg.pretext:
-        raise ValueError("completion_weight is a pretext loss: set pretext=True")
     completion = None
     if cfg.completion_weight > 0:
-        random_token_mask(1, mcfg.grid**2, cfg.mask_ratio)  # ValueError: a ratio that masks none or all
         completion = CrossViewCompletion(mcfg.enc_dim, mcfg.patch_size).to(device)
     model.to(device)
     params = list(model.parameters()) + (list(completion.parameters()) if completion is not None else [])

@@ -21,7 +21,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["CrossViewCompletion", "completion_loss", "patchify", "random_token_mask"]
+from dvmcli.rotation.network import patchify
+
+__all__ = ["CrossViewCompletion", "completion_loss", "masked_count", "random_token_mask"]
 
 
 class CrossViewCompletion(nn.Module):
@@ -29,7 +31,6 @@ class CrossViewCompletion(nn.Module):
 
     def __init__(self, enc_dim: int, patch_size: int) -> None:
         super().__init__()
-        self.patch_size = int(patch_size)
         self.mask_token = nn.Parameter(torch.zeros(enc_dim))
         nn.init.normal_(self.mask_token, std=0.02)  # as MAE / CroCo initialise theirs
         self.head = nn.Sequential(nn.LayerNorm(enc_dim, eps=1e-6), nn.Linear(enc_dim, 3 * patch_size**2))
@@ -38,30 +39,27 @@ class CrossViewCompletion(nn.Module):
         return self.head(tokens)
 
 
-def random_token_mask(
-    batch: int, tokens: int, ratio: float, generator: torch.Generator | None = None
-) -> Tensor:
-    """``(batch, tokens)`` bool, exactly ``round(ratio * tokens)`` True per row, drawn uniformly.
+def masked_count(ratio: float, tokens: int) -> int:
+    """How many of ``tokens`` a mask ratio hides: ``round(ratio * tokens)``.
 
-    Raises ValueError unless ``0 < ratio < 1`` leaves at least one token masked and one visible.
+    Raises ValueError unless ``0 < ratio < 1`` masks at least one token and leaves one visible.
     """
     k = round(float(ratio) * tokens)
     if not 0 < ratio < 1 or not 0 < k < tokens:
-        raise ValueError(f"mask ratio {ratio} must mask at least one of {tokens} tokens and leave one")
+        raise ValueError(f"mask ratio {ratio} masks none or all of the {tokens} query tokens")
+    return k
+
+
+def random_token_mask(
+    batch: int, tokens: int, ratio: float, generator: torch.Generator | None = None
+) -> Tensor:
+    """``(batch, tokens)`` bool, exactly :func:`masked_count` True per row, drawn uniformly
+    (ValueError for a ratio that masks none or all)."""
+    k = masked_count(ratio, tokens)
     order = torch.rand(batch, tokens, generator=generator).argsort(dim=1)
     mask = torch.zeros(batch, tokens, dtype=torch.bool)
     mask.scatter_(1, order[:, :k], True)
     return mask
-
-
-def patchify(images: Tensor, patch: int) -> Tensor:
-    """``(B, C, n p, n p)`` -> ``(B, n*n, p*p*C)``: token ``row * n + col`` holds its patch's
-    pixels in (row, col, channel) order, the token order of the network's encoder."""
-    B, C, H, W = images.shape
-    if H != W or H % patch:
-        raise ValueError(f"images of {H}x{W} px do not split into {patch}-px patches")
-    n = H // patch
-    return images.reshape(B, C, n, patch, n, patch).permute(0, 2, 4, 3, 5, 1).reshape(B, n * n, -1)
 
 
 def completion_loss(pred: Tensor, images: Tensor, mask: Tensor, patch: int) -> Tensor:
