@@ -11,7 +11,7 @@ import time
 import pytest
 from click.testing import CliRunner
 
-from dvmcli.batch import parse_shard, shard_items, shard_of
+from dvmcli.batch import DuplicateId, group_by_reference, parse_shard, shard_items, shard_of
 from dvmcli.batch.ray_engine import ray_available
 from dvmcli.cli import cli
 from dvmcli.errors import InputError
@@ -97,6 +97,22 @@ def test_worker_processes_write_what_one_process_writes(tmp_path):
     assert one.read_bytes() == two.read_bytes()
     r = run("batch", "--pairs", p, "-o", two, "--engine", "ray", "--workers", "2")
     assert r.exit_code == 2 and "--workers is for the local engine" in r.output
+
+
+def test_pairs_that_share_a_reference_are_grouped_in_order():
+    def item(i, ref, box=None):
+        return f"p{i}", {"ref": ref, "query": f"q{i}.png", "ref_bbox": box, "K_ref": None}
+
+    items = [item(0, "a.png"), item(1, "a.png"), item(2, "a.png", [0, 0, 5, 5]), item(3, "b.png"),
+             ("bad", InputError("unreadable")), item(5, "b.png"), item(6, "b.png"),
+             item(7, "b.png")]  # fmt: skip
+    items.append(("p6", DuplicateId("p6", items[-2][1])))
+    groups = group_by_reference(items, max_group=2)
+    assert [[pid for pid, _ in g] for g in groups] == [
+        ["p0", "p1"], ["p2"], ["p3"], ["bad"], ["p5", "p6"], ["p7"], ["p6"]
+    ]  # another box is another reference crop; an unreadable line or a duplicate stands alone
+    assert [it for g in groups for it in g] == items
+    assert group_by_reference([]) == []
 
 
 def test_default_workers_follow_cores_and_pairs(monkeypatch):

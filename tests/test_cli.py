@@ -241,9 +241,11 @@ def test_bench_batch_engine_times_one_and_several_processes(tmp_path):
     r = run("bench", "--engine", "batch", "--pairs", "4", "--workers", "2", "--features", "xfeat", "--json")
     assert r.exit_code == 0, r.stderr
     rows = json.loads(r.stdout)
-    assert [(x["engine"], x["workers"]) for x in rows] == [("local", 1), ("local", 2)]
+    assert [(x["engine"], x["workers"]) for x in rows] == [("local", 1), ("local", 2), ("sift baseline", 2)]
     assert all(x["pairs"] == 4 and x["failed"] == 0 and x["pairs_per_s"] > 0 for x in rows)
-    assert rows[0]["ratio_to_first"] == 1.0
+    assert rows[0]["ratio_to_first"] == 1.0 and rows[2]["ratio_to_baseline"] == 1.0
+    assert rows[1]["ratio_to_baseline"] == pytest.approx(rows[1]["pairs_per_s"] / rows[2]["pairs_per_s"])
+    assert {x["pairs_file"] for x in rows} == {"bundled examples"}
     empty = tmp_path / "empty.jsonl"
     empty.write_text("{not json\n")
     one_line_error(run("bench", "--engine", "batch", "--pairs-file", empty), contains="no readable pairs")

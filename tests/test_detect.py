@@ -14,22 +14,24 @@ from PIL import Image
 from dvmcli.cli import cli
 from dvmcli.detect import Detection, get_detector
 from dvmcli.detect.lite import (
-    IN_CHANNELS,
     RANK_FEATURES,
     RANKINGS,
-    TARGET_IN_CHANNELS,
     AppearanceHead,
     LiteConfig,
     LiteDetector,
     ProposalHead,
     TargetHead,
+    decode,
+    nms,
+    working_shape,
+)
+from dvmcli.detect.maps import (
+    IN_CHANNELS,
+    TARGET_IN_CHANNELS,
     best_descriptor_map,
     colour_backprojection,
     colour_histogram,
-    decode,
-    nms,
     target_inputs,
-    working_shape,
 )
 from dvmcli.detect.prompt import colour_likelihood, colour_table, parse_prompt
 from dvmcli.eval.metrics import box_iou

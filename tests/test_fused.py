@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -169,26 +170,36 @@ def test_the_network_branch_runs_when_switched_on():
 
 @needs_wheels
 def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
-    from dvmcli.rotation.matching import FeatureMatching
+    from dvmcli.rotation.matching import CascadeGate, FeatureMatching
 
     be = FeatureMatching(features="xfeat,aliked-n16")
     assert len(be.stages) == 2 and "aliked-lightglue" in be.weights_name
     assert be.stages[1] is None  # built when first needed
     with pytest.raises(ValueError, match="valid names: auto, fp32, bf16"):
         FeatureMatching(features="sift", precision="fp16")  # checked although SIFT ignores it
-    calls = []
-    second, second_matcher = be.stage(1)
 
-    def spy(img):
-        calls.append(img.shape)
-        return second(img)
+    def spy_on_second(backend) -> list:
+        calls = []
+        second, second_matcher = backend.stage(1)
 
-    be.stages[1] = (spy, second_matcher)
+        def spy(img):
+            calls.append(img.shape)
+            return second(img)
+
+        backend.stages[1] = (spy, second_matcher)
+        return calls
+
+    calls = spy_on_second(be)
     img = textured(256, seed=6)
     K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
     assert be(img, img.copy(), K, K).confidence > 0.9 and calls == []  # XFeat was sure
     flat = np.full((256, 256, 3), 128, np.uint8)
-    out = be(flat, flat + 1, K, K)  # nothing to match: both stages run, identity with confidence 0
+    out = be(flat, flat + 1, K, K)  # no texture: the gate keeps the second stage from running
+    assert calls == [] and out.confidence == 0.0
+    # With the gate open, both stages run where XFeat is unsure; the identity with confidence 0.
+    be = FeatureMatching(features="xfeat,aliked-n16", gate=CascadeGate(min_keypoint_share=0.0, min_crop_px=0))
+    calls = spy_on_second(be)
+    out = be(flat, flat + 1, K, K)
     assert len(calls) == 2 and out.confidence == 0.0
     be(flat, flat + 2, K, K)  # the reference's features are cached: only the new query is extracted
     assert len(calls) == 3
@@ -199,6 +210,40 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
         FeatureMatching(features="xfeat,sift", matcher="mnn")
     with pytest.raises(ValueError, match="valid names"):
         FeatureMatching(features="xfeat,superpoint")
+
+
+def test_the_gate_needs_a_full_keypoint_budget_and_full_size_crops():
+    from dvmcli.rotation.matching import CASCADE_STOP, GATE, MatchStats, second_stage_can_help
+
+    full = MatchStats((1024, 1024), 30, 12, "essential")
+    assert second_stage_can_help(full, 0.05, 1024, 512)
+    assert not second_stage_can_help(full, CASCADE_STOP, 1024, 512)  # the first stage was sure
+    assert not second_stage_can_help(full, 0.05, 1024, 511)  # an object too small for the full size
+    assert not second_stage_can_help(MatchStats((1024, 1023), 30, 12, "essential"), 0.05, 1024, 512)
+    assert second_stage_can_help(MatchStats((600, 700), 0, 0, "none"), 0.0, 1024, 512,
+                                 replace(GATE, min_keypoint_share=0.5))  # fmt: skip
+
+
+def test_crops_are_sized_by_their_object():
+    from dvmcli.rotation.matching import FeatureMatching, working_size
+
+    assert working_size(920, 512) == 512  # shrunk, as always
+    assert working_size(100, 512) == 416  # 4x, rounded up to a multiple of 32
+    assert working_size(20, 512) == 128  # never below the floor
+    assert working_size(20, 512, None) == 512  # upsampling not capped
+    be = FeatureMatching(features="xfeat")
+    assert be.crop_size(60) == 256 and be.input_size == 512
+
+
+def test_small_objects_get_small_crops_end_to_end():
+    from dvmcli.api import Estimator
+
+    e = Estimator.from_pretrained(rotation="matching", features="xfeat")
+    img = textured(200, seed=3)
+    crop, params = e.crop(img, (50, 50, 110, 110))  # a 60 px box: its square spans 69 px
+    assert crop.shape == (288, 288, 3) and params.size == 288
+    res = e(img, img.copy(), bbox=(50, 50, 110, 110), ref_bbox=(50, 50, 110, 110))
+    assert res.angle_deg < 1.0
 
 
 def test_the_identity_fallback_says_why():

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from dvmcli.config import EstimatorConfig
-from dvmcli.crop import crop_square
+from dvmcli.crop import crop_square, square_box
 from dvmcli.detect import Detection, check_box_in_image, get_detector
 from dvmcli.errors import InputError
 from dvmcli.geometry import (
@@ -23,7 +23,7 @@ from dvmcli.geometry import (
 from dvmcli.io.images import load_image
 from dvmcli.io.intrinsics import default_K, parse_K
 from dvmcli.io.pairs import parse_box, parse_rotation
-from dvmcli.rotation import RotationBackend, get_rotation_backend
+from dvmcli.rotation import RotationBackend, crop_size, get_rotation_backend
 from dvmcli.translation import TranslationEstimate, estimate_translation
 
 __all__ = ["Estimator", "PoseResult", "Reference"]
@@ -184,6 +184,13 @@ class Estimator:
             self._detectors[name] = get_detector(name, **given)
         return self._detectors[name]
 
+    def crop(self, image: np.ndarray, xyxy, scale: float | None = None):
+        """The rotation backend's square crop around the box ``xyxy`` (image pixels), at the side
+        the backend wants for that object: ``(S, S, 3)`` and its :class:`~dvmcli.crop.CropParams`.
+        ``scale`` enlarges the box's longer side (default ``config.crop_scale``)."""
+        scale = self.config.crop_scale if scale is None else scale
+        return crop_square(image, xyxy, crop_size(self.rotation, square_box(xyxy, scale)[2]), scale)
+
     def _reference_box(self, ref_img: np.ndarray, prompt: str | None, warnings: list[str]) -> Detection:
         """The reference's box when none is given: the whole image, unless a prompt finds the
         object in a reference that is not an object-centred crop (its box under
@@ -273,10 +280,9 @@ class Estimator:
 
         # Crops and rotation.
         tr = time.perf_counter()
-        size = self.rotation.input_size
         s = self.config.crop_scale
-        ref_crop, ref_cp = crop_square(ref_img, rbox.xyxy, size, s)
-        q_crop, q_cp = crop_square(q_img, box.xyxy, size, s)
+        ref_crop, ref_cp = self.crop(ref_img, rbox.xyxy, s)
+        q_crop, q_cp = self.crop(q_img, box.xyxy, s)
         est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(Kr), q_cp.crop_K(Kq))
         rotation_ms = (time.perf_counter() - tr) * 1e3
         warnings.extend(est.warnings)

@@ -29,6 +29,7 @@ __all__ = [
     "done_ids",
     "estimate_item",
     "folder_items",
+    "group_by_reference",
     "jsonable",
     "merge_results",
     "pairs_items",
@@ -40,6 +41,8 @@ __all__ = [
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+# The bundled example pairs of a source checkout (benchmarks cycle them).
+EXAMPLES = Path(__file__).resolve().parents[3] / "examples"
 Item = tuple[str, "dict | InputError"]
 
 
@@ -202,6 +205,36 @@ def pending_items(items: Iterable[Item], done: set[str]) -> list[Item]:
     return todo
 
 
+MAX_GROUP = 16  # pairs per group at most, so that a long run of one reference still spreads over workers
+
+
+def _reference_key(spec: dict | InputError) -> str | None:
+    """What makes two items' reference crops the same: image, box and intrinsics (None: no reference)."""
+    if not isinstance(spec, dict):
+        return None
+    return json.dumps([spec.get("ref"), spec.get("ref_bbox"), spec.get("K_ref")], sort_keys=True)
+
+
+def group_by_reference(items: list[Item], max_group: int = MAX_GROUP) -> list[list[Item]]:
+    """Consecutive items that share a reference, in input order, as groups of at most ``max_group``.
+
+    An engine hands each group to one worker, whose feature cache then extracts the
+    reference once for the whole group (a folder run, or a pairs file sorted by
+    reference); unreadable lines are groups of their own. Concatenated, the groups
+    are ``items`` again.
+    """
+    groups: list[list[Item]] = []
+    last = None
+    for pid, spec in items:
+        key = _reference_key(spec)
+        if groups and key is not None and key == last and len(groups[-1]) < max_group:
+            groups[-1].append((pid, spec))
+        else:
+            groups.append([(pid, spec)])
+        last = key
+    return groups
+
+
 def run_local(est, items: Iterable[Item], writer: ResultsWriter, advance: Callable[[], None]) -> None:
     """Estimate the items one after the other in this process."""
     for pid, spec in items:
@@ -242,8 +275,7 @@ def merge_results(inputs: list[Path], output: Path) -> dict:
 def example_items(n: int, pairs: Path | None = None) -> list[Item]:
     """``n`` pairs cycling over the lines of ``pairs`` (default: the bundled examples, with
     their ground-truth boxes), for benchmarks; ids get a running number so none repeats."""
-    root = Path(__file__).resolve().parents[3] / "examples"
-    pairs = Path(pairs) if pairs is not None else root / "pairs.jsonl"
+    pairs = Path(pairs) if pairs is not None else EXAMPLES / "pairs.jsonl"
     good = [(pid, spec) for pid, spec in pairs_items(pairs) if not isinstance(spec, InputError)]
     if not good:
         raise InputError(f"no readable pairs in {pairs}")

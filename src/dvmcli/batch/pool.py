@@ -16,7 +16,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -70,8 +70,8 @@ def _init_worker(config: dict, threads: int, parent: int) -> None:
     _EST = Estimator.from_pretrained(config=EstimatorConfig(**config))
 
 
-def _work(item: Item) -> dict:
-    return estimate_item(_EST, *item)
+def _work(group: list[Item]) -> list[dict]:
+    return [estimate_item(_EST, pid, spec) for pid, spec in group]
 
 
 def run_processes(
@@ -97,14 +97,17 @@ def run_processes(
         max_workers=workers, mp_context=ctx, initializer=_init_worker,
         initargs=(asdict(config), threads_per_worker, os.getpid()),
     ) as pool:  # fmt: skip
-        # Unreadable and duplicate lines need no worker, but keep their place in the output.
-        futures = [None if isinstance(spec, InputError) else pool.submit(_work, (pid, spec))
-                   for pid, spec in items]  # fmt: skip
+        # Pairs that share a reference go to one worker together (its feature cache then
+        # extracts the reference once). Unreadable and duplicate lines need no worker, but
+        # keep their place in the output.
+        groups = group_by_reference(items)
+        futures = [None if isinstance(g[0][1], InputError) else pool.submit(_work, g) for g in groups]
         try:
-            for (pid, spec), fut in zip(items, futures, strict=True):
-                rec = estimate_item(None, pid, spec) if fut is None else fut.result()
-                writer.write(rec, repeat=isinstance(spec, DuplicateId))
-                advance()
+            for group, fut in zip(groups, futures, strict=True):
+                recs = [estimate_item(None, *group[0])] if fut is None else fut.result()
+                for (_, spec), rec in zip(group, recs, strict=True):
+                    writer.write(rec, repeat=isinstance(spec, DuplicateId))
+                    advance()
         except BrokenProcessPool as exc:
             raise InputError(f"a batch worker process died ({exc}); rerun with --resume") from None
         finally:

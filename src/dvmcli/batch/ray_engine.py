@@ -1,10 +1,12 @@
 """The Ray engine of `dvm batch`: a Ray dataset of pairs through a pool of estimator actors.
 
 Each actor builds one :class:`~dvmcli.api.Estimator` (weights loaded once) and
-estimates one pair per call; results stream back to the driver in input order
-and go through the same :class:`~dvmcli.batch.ResultsWriter` as the local
-engine, so the output file and ``--resume`` keep their guarantees. Ray Data
-restarts an actor whose process dies and runs its pair again; the writer keeps
+estimates one group of pairs per call (consecutive pairs that share a reference,
+:func:`~dvmcli.batch.group_by_reference`, so the reference is extracted once);
+results stream back to the driver in input order and go through the same
+:class:`~dvmcli.batch.ResultsWriter` as the local engine, so the output file and
+``--resume`` keep their guarantees. Ray Data restarts an actor whose process
+dies and runs its group again; the writer keeps
 the first complete record of each id, so a retry is never written twice.
 
 Without an address (and without ``RAY_ADDRESS``) a local Ray starts on this
@@ -18,7 +20,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -36,7 +38,8 @@ def ray_available() -> bool:
 
 
 class EstimatorActor:
-    """One estimator per actor process; called on batches of ``{"id", "spec"}`` rows."""
+    """One estimator per actor process; called on batches of ``{"group"}`` rows, each a JSON
+    list of ``[id, spec]`` items; returns each group's result records as a JSON list."""
 
     def __init__(self, config: dict, threads: int) -> None:
         import torch
@@ -49,9 +52,10 @@ class EstimatorActor:
 
     def __call__(self, batch: dict) -> dict:
         out = []
-        for pid, spec in zip(batch["id"], batch["spec"], strict=True):
-            out.append(json.dumps(estimate_item(self.est, str(pid), json.loads(str(spec)))))
-        return {"id": list(batch["id"]), "result": out}
+        for group in batch["group"]:
+            recs = [estimate_item(self.est, str(pid), spec) for pid, spec in json.loads(str(group))]
+            out.append(json.dumps(recs))
+        return {"result": out}
 
 
 def _init_ray(address: str | None) -> None:
@@ -85,14 +89,15 @@ def run_ray(
         raise InputError("the ray engine needs the optional extra: pip install 'dvmcli[ray]'")
     import ray.data
 
-    good = [{"id": pid, "spec": json.dumps(spec)} for pid, spec in items if not isinstance(spec, InputError)]
-    rows = iter(())
+    good = [it for it in items if not isinstance(it[1], InputError)]
+    groups = [{"group": json.dumps(g)} for g in group_by_reference(good)]
+    results = iter(())
     if good:
         _init_ray(address)
         ctx = ray.data.DataContext.get_current()
         ctx.execution_options.preserve_order = True  # results in input order, as the local engine's
         ctx.enable_progress_bars = False  # the CLI draws its own
-        ds = ray.data.from_items(good, override_num_blocks=min(len(good), 4 * actors))
+        ds = ray.data.from_items(groups, override_num_blocks=min(len(groups), 4 * actors))
         ds = ds.map_batches(
             EstimatorActor,
             fn_constructor_kwargs={"config": asdict(config), "threads": threads_per_actor},
@@ -101,14 +106,11 @@ def run_ray(
             compute=ray.data.ActorPoolStrategy(size=actors),
             num_cpus=1,
         )
-        rows = iter(ds.iter_rows())
+        rows = ds.iter_rows()
+        results = (rec for row in rows for rec in json.loads(str(row["result"])))
     # Unreadable and duplicate lines need no worker; they keep their place in the output.
     for pid, spec in items:
-        rec = (
-            estimate_item(None, pid, spec)
-            if isinstance(spec, InputError)
-            else json.loads(str(next(rows)["result"]))
-        )
+        rec = estimate_item(None, pid, spec) if isinstance(spec, InputError) else next(results)
         writer.write(rec, repeat=isinstance(spec, DuplicateId))
         advance()
-    next(rows, None)  # let the dataset's iterator finish while Ray is still up
+    next(results, None)  # let the dataset's iterator finish while Ray is still up

@@ -32,33 +32,37 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dvmcli.detect import DETECTORS, Detection
+from dvmcli.detect.maps import (
+    IN_CHANNELS,
+    STRIDE,
+    TARGET_IN_CHANNELS,
+    best_descriptor_map,
+    colour_backprojection,
+    colour_histogram,
+    head_inputs,
+    target_inputs,
+    to_tensor,
+)
 from dvmcli.detect.prompt import ParsedPrompt, colour_likelihood, parse_prompt
+from dvmcli.detect.refine import fuse, fusion_uses_similarity, refine, refine_parts
+from dvmcli.detect.verify import verify_parts, verify_similarity
 from dvmcli.errors import WeightsError
 from dvmcli.eval.metrics import box_iou
 
 __all__ = [
     "DEFAULT_WEIGHTS",
-    "IN_CHANNELS",
     "RANK_FEATURES",
     "RANKINGS",
-    "TARGET_IN_CHANNELS",
     "LiteConfig",
     "LiteDetector",
     "ProposalHead",
     "TargetHead",
-    "best_descriptor_map",
-    "colour_backprojection",
     "decode",
     "detector_parts",
-    "head_inputs",
-    "target_inputs",
 ]
 
 DEFAULT_WEIGHTS = "detector-lite"
-STRIDE = 8  # XFeat's descriptor map is 1/8 of the image
-IN_CHANNELS = 64 + 1 + 6  # XFeat descriptors, XFeat reliability, colour mean and spread per cell
 REF_SIZES = (64, 128, 192)  # reference crop sides, px: the object spans about 56, 111, 167 working px
-HIST_BINS = (8, 3, 3)  # hue, saturation, value bins of the colour histograms
 # The ranking's inputs, in order; each ranking uses a subset (the paper's ablation).
 RANK_FEATURES = ("objectness", "colour", "similarity", "histogram", "chamfer", "mutual", "appearance", "fill",
                  "coverage", "target", "target_iou")  # fmt: skip
@@ -68,10 +72,6 @@ RANKINGS = {
     "reference": ("similarity", "histogram", "chamfer", "mutual", "appearance", "target", "target_iou"),
     "both": RANK_FEATURES,
 }
-# The target head's inputs: the proposal head's inputs and outputs, then the reference's
-# correlation with each cell (appearance cosine, best raw-descriptor cosine, colour
-# back-projection) and the elementwise product of the cell's and the reference's embeddings.
-TARGET_IN_CHANNELS = IN_CHANNELS + 6 + 3 + 64
 
 
 @dataclass(frozen=True)
@@ -159,44 +159,6 @@ class TargetHead(ProposalHead):
         super().__init__(width, dilations, in_channels=TARGET_IN_CHANNELS)
 
 
-def target_inputs(inp: torch.Tensor, out: torch.Tensor, app: torch.Tensor, ref_emb: torch.Tensor,
-                  best_desc: torch.Tensor, colour: torch.Tensor) -> torch.Tensor:  # fmt: skip
-    """The target head's input ``(B, TARGET_IN_CHANNELS, h, w)``.
-
-    ``inp`` ``(B, IN_CHANNELS, h, w)`` head inputs, ``out`` ``(B, 6, h, w)`` the proposal head's
-    output, ``app`` ``(B, D, h, w)`` the appearance head's cell embeddings (any norm),
-    ``ref_emb`` ``(B, D)`` the reference's unit pooled embedding, ``best_desc`` and ``colour``
-    ``(B, 1, h, w)`` from :func:`best_descriptor_map` and :func:`colour_backprojection`.
-    """
-    app = F.normalize(app, dim=1)
-    prod = app * ref_emb[:, :, None, None]
-    # sqrt(D) brings the product of two unit vectors' entries to about unit scale.
-    return torch.cat([inp, out, prod.sum(1, keepdim=True), best_desc, colour, prod * app.shape[1] ** 0.5], 1)
-
-
-def best_descriptor_map(desc: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:
-    """``desc`` ``(64, h, w)`` unit XFeat descriptors, ``ref_cells`` ``(M, 64)`` -> ``(1, h, w)``:
-    each cell's best cosine to a reference foreground cell (0 with no reference cells)."""
-    h, w = desc.shape[-2:]
-    if not len(ref_cells):
-        return desc.new_zeros(1, h, w)
-    return (ref_cells.to(desc.dtype) @ desc.flatten(1)).max(0).values.view(1, h, w)
-
-
-def colour_backprojection(image: np.ndarray, ref_hist: np.ndarray) -> np.ndarray:
-    """``(H/8, W/8)`` float32 in [0, 1]: how much more common each cell's colours are on the
-    reference's object than in this image (Swain and Ballard's ratio histogram).
-
-    ``image`` ``(H, W, 3)`` uint8 RGB, H and W multiples of 8; ``ref_hist`` from :func:`colour_histogram`.
-    """
-    idx = _hist_index(image)
-    here = np.bincount(idx, minlength=len(ref_hist)) / idx.size
-    ratio = ref_hist / (ref_hist + here + 1e-6)
-    per_px = ratio[idx].reshape(image.shape[:2]).astype(np.float32)
-    cells = (image.shape[1] // STRIDE, image.shape[0] // STRIDE)
-    return cv2.resize(per_px, cells, interpolation=cv2.INTER_AREA)
-
-
 class AppearanceHead(nn.Module):
     """A learned per-cell appearance embedding on the head's inputs, for re-identifying the reference.
 
@@ -250,17 +212,6 @@ def pool_embedding(emb: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     return F.normalize((emb * w).sum((-1, -2)) / w.sum((-1, -2)).clamp_min(1e-6), dim=-1)
 
 
-def head_inputs(extractor, images: torch.Tensor) -> torch.Tensor:
-    """``(B, 3, H, W)`` float RGB in [0, 1] (H, W multiples of 32) -> ``(B, IN_CHANNELS, H/8, W/8)``.
-
-    XFeat is grey-level: the per-cell colour mean and spread carry what it cannot see.
-    """
-    desc, reliability = extractor.maps(images)
-    mean = F.avg_pool2d(images, STRIDE)
-    std = (F.avg_pool2d(images * images, STRIDE) - mean * mean).clamp_min(0).sqrt()
-    return torch.cat([desc, reliability, mean - 0.5, 2 * std], dim=1)
-
-
 def decode(out: torch.Tensor, k: int, min_peak: float) -> tuple[np.ndarray, np.ndarray]:
     """Boxes from one head output ``(6, h, w)``: ``(N, 4)`` xyxy in working px and ``(N,)`` peak scores."""
     heat = torch.sigmoid(out[0])
@@ -299,24 +250,6 @@ def working_shape(w: int, h: int, size: int) -> tuple[int, int]:
     """(W, H) multiples of 32 with the longer side about ``size``."""
     s = size / max(w, h)
     return max(32, int(round(w * s / 32)) * 32), max(32, int(round(h * s / 32)) * 32)
-
-
-def _to_tensor(image: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float().div_(255.0)
-
-
-def colour_histogram(image: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted HSV histogram of ``(H, W, 3)`` uint8 RGB, normalised to sum 1, ``(prod(HIST_BINS),)``."""
-    idx = _hist_index(image)
-    hist = np.bincount(idx, weights=weights.reshape(-1).astype(np.float64), minlength=int(np.prod(HIST_BINS)))
-    return hist / max(hist.sum(), 1e-9)
-
-
-def _hist_index(image: np.ndarray) -> np.ndarray:
-    """Each pixel's bin of :data:`HIST_BINS`, ``(H * W,)`` int64."""
-    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).reshape(-1, 3).astype(np.int64)
-    hb, sb, vb = HIST_BINS
-    return (hsv[:, 0] * hb // 180) * sb * vb + (hsv[:, 1] * sb // 256) * vb + hsv[:, 2] * vb // 256
 
 
 @dataclass
@@ -365,8 +298,6 @@ class LiteDetector:
         """``overrides`` replace fields of ``config`` (``ranking="prompt"``, ``weights=PATH``)."""
         from dataclasses import replace
 
-        from dvmcli.detect.refine import fusion_uses_similarity, refine_parts
-        from dvmcli.detect.verify import verify_parts
         from dvmcli.features import get_extractor
         from dvmcli.weights import load_state_dict, resolve_weights
 
@@ -440,7 +371,7 @@ class LiteDetector:
         ref = _Reference()
         crops = [crop_square(image, xyxy, s, scale)[0] for s in REF_SIZES]
         for s, crop in zip(REF_SIZES, crops, strict=True):
-            x = _to_tensor(crop)
+            x = to_tensor(crop)
             inp = head_inputs(self.extractor, x)
             fg = torch.sigmoid(self.head(inp)[0, 5])
             desc = inp[0, :64]
@@ -560,7 +491,7 @@ class LiteDetector:
         h, w = image.shape[:2]
         W, H = working_shape(w, h, self.config.working_size)
         work = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA if W < w else cv2.INTER_LINEAR)
-        inp = head_inputs(self.extractor, _to_tensor(work))
+        inp = head_inputs(self.extractor, to_tensor(work))
         out = self.head(inp)[0]
         boxes, obj = decode(out, self.config.max_proposals, self.config.min_peak)
         ref = self.reference_features(reference, reference_box) if reference is not None else None
@@ -651,8 +582,6 @@ class LiteDetector:
         the verifier's cosines ``(k,)`` (None without a verifier); None
         where ``k`` is 0 or the weights lack the refinement, appearance or target head.
         """
-        from dvmcli.detect.refine import refine
-        from dvmcli.detect.verify import verify_similarity
 
         k = self.config.second_stage if k is None else k
         if not k or self.refiner is None or self.target is None or self.appearance is None or not len(order):
@@ -673,7 +602,6 @@ class LiteDetector:
         for the refined ones) and the new order: the refined ones first, by fused probability, then
         the rest as before. Unchanged where the stage is off or the weights have no refinement head.
         """
-        from dvmcli.detect.refine import fuse
 
         best = self.refine_best(image, reference, reference_box, boxes, order)
         if best is None:

@@ -25,14 +25,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dvmcli.crop import crop_square, square_box
-from dvmcli.detect.lite import (
+from dvmcli.detect.maps import (
     STRIDE,
     TARGET_IN_CHANNELS,
-    _to_tensor,
     best_descriptor_map,
     colour_backprojection,
     head_inputs,
     target_inputs,
+    to_tensor,
 )
 
 __all__ = ["REFINE_CONTEXT", "REFINE_IN_CHANNELS", "REFINE_SIZE", "VERIFY_SCALE", "RefineHead",
@@ -117,7 +117,7 @@ def refine_inputs(det, image: np.ndarray, boxes: np.ndarray, ref) -> tuple[torch
     """
     windows = crop_windows(boxes)
     crops = [crop_square(image, (w[0], w[1], w[0] + w[2], w[1] + w[2]), REFINE_SIZE, 1.0)[0] for w in windows]
-    x = torch.cat([_to_tensor(c) for c in crops])
+    x = torch.cat([to_tensor(c) for c in crops])
     inp = head_inputs(det.extractor, x)
     out = det.head(inp)
     app = det.appearance(inp)

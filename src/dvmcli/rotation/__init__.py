@@ -32,7 +32,7 @@ class RotationEstimate:
 
 class RotationBackend(Protocol):
     name: str  # registry name
-    input_size: int  # side of the square crops it wants, pixels
+    input_size: int  # side of the square crops it wants, pixels (at most, where it has crop_size)
     weights_name: str | None  # weights it runs with, None for classical methods
     sha256: str | None  # sha256 of the weights file
     accepts: frozenset[str]  # which of the options "weights", "features", "fallback", "precision" it uses
@@ -40,6 +40,14 @@ class RotationBackend(Protocol):
     def __call__(
         self, ref_crop: np.ndarray, query_crop: np.ndarray, K_ref: np.ndarray, K_query: np.ndarray
     ) -> RotationEstimate: ...
+
+
+def crop_size(backend: RotationBackend, side_px: float) -> int:
+    """Side, in pixels, of the square crop ``backend`` wants of a square that spans ``side_px``
+    image pixels: its ``crop_size(side_px)`` where it chooses by the object's size, else its
+    fixed ``input_size``."""
+    choose = getattr(backend, "crop_size", None)
+    return int(choose(side_px)) if choose is not None else int(backend.input_size)
 
 
 ROTATIONS: Registry[RotationBackend] = Registry("rotation")

@@ -140,15 +140,20 @@ class FusedRotation:
         """Forget the matcher's cached crop features."""
         self.matcher.clear_cache()
 
+    def crop_size(self, side_px: float) -> int:
+        """The matcher's crop side for an object square of ``side_px`` image pixels."""
+        return self.matcher.crop_size(side_px)
+
     def _network(self, ref_crop, query_crop, K_ref, K_query, matches=None) -> RotationEstimate:
         n = self.network.input_size
-        s = n / ref_crop.shape[0]
         # Corner-origin pixels: resizing by s scales K's first two rows and the matches exactly.
-        A = np.diag([s, s, 1.0])
+        # The two crops may differ in size (the matcher sizes each by its object).
+        s_r, s_q = n / ref_crop.shape[0], n / query_crop.shape[0]
         small = [cv2.resize(c, (n, n), interpolation=cv2.INTER_AREA) for c in (ref_crop, query_crop)]
         if matches is not None:
-            matches = (matches[0] * s, matches[1] * s)
-        return self.network(small[0], small[1], A @ K_ref, A @ K_query, matches=matches)
+            matches = (matches[0] * s_r, matches[1] * s_q)
+        K_r, K_q = np.diag([s_r, s_r, 1.0]) @ K_ref, np.diag([s_q, s_q, 1.0]) @ K_query
+        return self.network(small[0], small[1], K_r, K_q, matches=matches)
 
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
         matched, pts = self.matcher.estimate(ref_crop, query_crop, K_ref, K_query)

@@ -24,10 +24,14 @@ from dvmcli.rotation.two_view import solve_rotation
 __all__ = [
     "CONFIDENCE_FIT",
     "DEFAULT_FEATURES",
+    "GATE",
+    "CascadeGate",
     "FeatureMatching",
     "MatchStats",
     "cascade_pick",
     "matching_confidence",
+    "second_stage_can_help",
+    "working_size",
 ]
 
 T = TypeVar("T")
@@ -38,6 +42,10 @@ DEFAULT_FEATURES = "xfeat,aliked-n16"  # fast XFeat first; ALIKED where XFeat is
 _INPUT_SIZE = {"sift": 384}
 DEFAULT_INPUT_SIZE = 512
 DEFAULT_MAX_KEYPOINTS = 1024  # LighterGlue's cost grows ~quadratically with it; 1024 keeps ~100 ms a pair
+# A crop is made at most this many times larger than the object's square in the image (then
+# at least MIN_INPUT_SIZE): upsampling adds no detail, only pixels to run the networks on.
+DEFAULT_MAX_UPSAMPLE: float | None = 4.0
+MIN_INPUT_SIZE = 128
 
 # P(error < 15 deg) = sigmoid(a * log(1 + inliers) + b * inlier_share + c): a logistic
 # regression on the synth validation split (1,000 pairs of train-split objects at 128
@@ -73,6 +81,44 @@ class MatchStats:
     model: str  # "essential", "rotation" or "none"
 
 
+@dataclass(frozen=True)
+class CascadeGate:
+    """When a cascade's later stage may run, judged from the stage before it.
+
+    A later stage costs several times the first (ALIKED + LightGlue: about 2 s a
+    pair on one thread, XFeat + LighterGlue 0.3 s), so it runs only where the
+    first stage's evidence says it can change the answer. Chosen with
+    ``scripts/cascade_probe.py`` and ``scripts/choose_cascade_gate.py`` (the
+    numbers are in docs/results.md).
+    """
+
+    # The first extractor filled at least this share of its keypoint budget on both crops.
+    # Fewer keypoints mean too little texture (plain, weakly textured or tiny objects):
+    # there the second extractor found no answer either, while every answer it added on
+    # the real photo sets came where the first one had filled its budget.
+    min_keypoint_share: float = 1.0
+    # ... and both crops are at least this many pixels on a side. Crops are sized by their
+    # object (FeatureMatching.crop_size), so a smaller crop is an object too small to show
+    # the detail the second extractor needs (at most 4x upsampled: under 128 image px).
+    min_crop_px: int = 512
+
+
+GATE = CascadeGate()
+
+
+def second_stage_can_help(
+    stats: MatchStats, confidence: float, budget: int, crop_px: int, gate: CascadeGate = GATE
+) -> bool:
+    """Whether a cascade's next stage may run after a stage that saw ``stats`` with ``confidence``.
+
+    ``budget`` is that stage's keypoint budget per crop; ``crop_px`` the smaller crop's
+    side. A stage at least :data:`CASCADE_STOP` confident ends the cascade anyway.
+    """
+    if confidence >= CASCADE_STOP or crop_px < gate.min_crop_px:
+        return False
+    return min(stats.keypoints) >= gate.min_keypoint_share * budget
+
+
 def matching_confidence(inliers: int, matches: int, fit: dict | None = None) -> float:
     """Calibrated P(error < 15 deg) from the inlier count and share, in [0, 1]."""
     fit = fit or CONFIDENCE_FIT
@@ -80,6 +126,16 @@ def matching_confidence(inliers: int, matches: int, fit: dict | None = None) -> 
         return 0.0
     z = fit["a"] * math.log1p(inliers) + fit["b"] * (inliers / matches) + fit["c"]
     return 1.0 / (1.0 + math.exp(-z))
+
+
+def working_size(side_px: float, input_size: int, max_upsample: float | None = DEFAULT_MAX_UPSAMPLE) -> int:
+    """Crop side for an object square of ``side_px`` image pixels: ``input_size``, or less where
+    that would upsample it more than ``max_upsample`` times (None: never less), as a multiple
+    of 32 and at least :data:`MIN_INPUT_SIZE`."""
+    if max_upsample is None:
+        return int(input_size)
+    want = math.ceil(float(side_px) * max_upsample / 32) * 32
+    return int(min(input_size, max(MIN_INPUT_SIZE, want)))
 
 
 @ROTATIONS.register("matching")
@@ -99,6 +155,8 @@ class FeatureMatching:
         solver: str = "poselib",
         threshold_px: float = 1.0,
         seed: int = 0,
+        gate: CascadeGate = GATE,
+        max_upsample: float | None = DEFAULT_MAX_UPSAMPLE,
         **_: object,
     ) -> None:
         from dvmcli.features import compute_dtype, default_matcher, get_extractor, get_matcher, weight_files
@@ -129,6 +187,9 @@ class FeatureMatching:
         self.solver = solver  # "poselib" or "opencv"
         self.threshold_px = float(threshold_px)  # inlier threshold, crop pixels
         self.seed = int(seed)  # RANSAC seed, so results are reproducible
+        self.max_keypoints = int(max_keypoints)  # per crop, for every extractor of the cascade
+        self.gate = gate  # when a later cascade stage runs
+        self.max_upsample = max_upsample  # crop side <= this x the object's square (None: input_size)
         files = tuple(dict.fromkeys(f for n, m in self._stage_names for f in weight_files(n, m)))
         self.weights_name = "+".join(files) if files else None
         shas = [s for s in (sha256(f) for f in files) if s]
@@ -137,6 +198,12 @@ class FeatureMatching:
         # Features of the latest crops by content: a batch against one reference (folder
         # mode, several queries of one object) extracts the reference once.
         self._cache: OrderedDict[tuple, object] = OrderedDict()
+
+    def crop_size(self, side_px: float) -> int:
+        """Crop side for an object square of ``side_px`` image pixels: ``input_size``, or less where
+        that would upsample the object more than ``max_upsample`` times (a multiple of 32, at
+        least :data:`MIN_INPUT_SIZE`)."""
+        return working_size(side_px, self.input_size, self.max_upsample)
 
     def clear_cache(self) -> None:
         """Forget the cached crop features (benchmarks time each pair from nothing)."""
@@ -179,10 +246,15 @@ class FeatureMatching:
     def estimate(self, ref_crop, query_crop, K_ref, K_query) -> tuple[RotationEstimate, tuple]:
         """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
         ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
-        runs = (
-            self._stage(*self.stage(i), ref_crop, query_crop, K_ref, K_query) for i in range(len(self.stages))
-        )
-        sol, conf, self.last_stats, pts = cascade_pick(runs, lambda run: run[1])
+        def runs():
+            for i in range(len(self.stages)):
+                run = self._stage(*self.stage(i), ref_crop, query_crop, K_ref, K_query)
+                yield run
+                crop_px = min(ref_crop.shape[0], query_crop.shape[0])
+                if not second_stage_can_help(run[2], run[1], self.max_keypoints, crop_px, self.gate):
+                    return
+
+        sol, conf, self.last_stats, pts = cascade_pick(runs(), lambda run: run[1])
         if sol is None:
             st = self.last_stats
             why = (

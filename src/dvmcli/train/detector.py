@@ -30,16 +30,12 @@ from PIL import Image
 from dvmcli.detect.lite import (
     RANK_FEATURES,
     RANKINGS,
-    STRIDE,
     LiteDetector,
     ProposalHead,
     TargetHead,
-    best_descriptor_map,
-    colour_backprojection,
     detector_parts,
-    head_inputs,
-    target_inputs,
 )
+from dvmcli.detect.maps import STRIDE, best_descriptor_map, colour_backprojection, head_inputs, target_inputs
 from dvmcli.eval.metrics import box_iou
 
 __all__ = [

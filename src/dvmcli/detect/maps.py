@@ -1,0 +1,107 @@
+"""What the lite detector's heads read, cell by cell: shared by its first and second stage.
+
+The proposal head (:mod:`dvmcli.detect.lite`) and the second stage that refines
+its boxes (:mod:`dvmcli.detect.refine`) read the same per-cell inputs: frozen
+XFeat maps at 1/8 of the image with colour statistics, and the reference's
+correlation with each cell. They live here so that both stages import them
+from one place and neither imports the other's internals.
+
+Shapes: images ``(B, 3, H, W)`` float RGB in [0, 1], H and W multiples of 32;
+cell maps ``(B, C, H/8, W/8)``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = [
+    "HIST_BINS",
+    "IN_CHANNELS",
+    "STRIDE",
+    "TARGET_IN_CHANNELS",
+    "best_descriptor_map",
+    "colour_backprojection",
+    "colour_histogram",
+    "head_inputs",
+    "target_inputs",
+    "to_tensor",
+]
+
+STRIDE = 8  # XFeat's descriptor map is 1/8 of the image
+IN_CHANNELS = 64 + 1 + 6  # XFeat descriptors, XFeat reliability, colour mean and spread per cell
+HIST_BINS = (8, 3, 3)  # hue, saturation, value bins of the colour histograms
+# The target head's inputs: the proposal head's inputs and outputs, then the reference's
+# correlation with each cell (appearance cosine, best raw-descriptor cosine, colour
+# back-projection) and the elementwise product of the cell's and the reference's embeddings.
+TARGET_IN_CHANNELS = IN_CHANNELS + 6 + 3 + 64
+
+
+def target_inputs(inp: torch.Tensor, out: torch.Tensor, app: torch.Tensor, ref_emb: torch.Tensor,
+                  best_desc: torch.Tensor, colour: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    """The target head's input ``(B, TARGET_IN_CHANNELS, h, w)``.
+
+    ``inp`` ``(B, IN_CHANNELS, h, w)`` head inputs, ``out`` ``(B, 6, h, w)`` the proposal head's
+    output, ``app`` ``(B, D, h, w)`` the appearance head's cell embeddings (any norm),
+    ``ref_emb`` ``(B, D)`` the reference's unit pooled embedding, ``best_desc`` and ``colour``
+    ``(B, 1, h, w)`` from :func:`best_descriptor_map` and :func:`colour_backprojection`.
+    """
+    app = F.normalize(app, dim=1)
+    prod = app * ref_emb[:, :, None, None]
+    # sqrt(D) brings the product of two unit vectors' entries to about unit scale.
+    return torch.cat([inp, out, prod.sum(1, keepdim=True), best_desc, colour, prod * app.shape[1] ** 0.5], 1)
+
+
+def best_descriptor_map(desc: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:
+    """``desc`` ``(64, h, w)`` unit XFeat descriptors, ``ref_cells`` ``(M, 64)`` -> ``(1, h, w)``:
+    each cell's best cosine to a reference foreground cell (0 with no reference cells)."""
+    h, w = desc.shape[-2:]
+    if not len(ref_cells):
+        return desc.new_zeros(1, h, w)
+    return (ref_cells.to(desc.dtype) @ desc.flatten(1)).max(0).values.view(1, h, w)
+
+
+def colour_backprojection(image: np.ndarray, ref_hist: np.ndarray) -> np.ndarray:
+    """``(H/8, W/8)`` float32 in [0, 1]: how much more common each cell's colours are on the
+    reference's object than in this image (Swain and Ballard's ratio histogram).
+
+    ``image`` ``(H, W, 3)`` uint8 RGB, H and W multiples of 8; ``ref_hist`` from :func:`colour_histogram`.
+    """
+    idx = _hist_index(image)
+    here = np.bincount(idx, minlength=len(ref_hist)) / idx.size
+    ratio = ref_hist / (ref_hist + here + 1e-6)
+    per_px = ratio[idx].reshape(image.shape[:2]).astype(np.float32)
+    cells = (image.shape[1] // STRIDE, image.shape[0] // STRIDE)
+    return cv2.resize(per_px, cells, interpolation=cv2.INTER_AREA)
+
+
+def head_inputs(extractor, images: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, H, W)`` float RGB in [0, 1] (H, W multiples of 32) -> ``(B, IN_CHANNELS, H/8, W/8)``.
+
+    XFeat is grey-level: the per-cell colour mean and spread carry what it cannot see.
+    """
+    desc, reliability = extractor.maps(images)
+    mean = F.avg_pool2d(images, STRIDE)
+    std = (F.avg_pool2d(images * images, STRIDE) - mean * mean).clamp_min(0).sqrt()
+    return torch.cat([desc, reliability, mean - 0.5, 2 * std], dim=1)
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """``(H, W, 3)`` uint8 RGB -> ``(1, 3, H, W)`` float32 in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float().div_(255.0)
+
+
+def colour_histogram(image: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted HSV histogram of ``(H, W, 3)`` uint8 RGB, normalised to sum 1, ``(prod(HIST_BINS),)``."""
+    idx = _hist_index(image)
+    hist = np.bincount(idx, weights=weights.reshape(-1).astype(np.float64), minlength=int(np.prod(HIST_BINS)))
+    return hist / max(hist.sum(), 1e-9)
+
+
+def _hist_index(image: np.ndarray) -> np.ndarray:
+    """Each pixel's bin of :data:`HIST_BINS`, ``(H * W,)`` int64."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).reshape(-1, 3).astype(np.int64)
+    hb, sb, vb = HIST_BINS
+    return (hsv[:, 0] * hb // 180) * sb * vb + (hsv[:, 1] * sb // 256) * vb + hsv[:, 2] * vb // 256
