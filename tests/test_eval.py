@@ -275,3 +275,38 @@ def test_eval_references_cli(tmp_path, synth_views):
     assert r.exit_code == 2 and "no views.jsonl" in r.stderr
     r = CliRunner().invoke(cli, ["eval", "--references", str(synth_views), "--max-refs", "9", "-o", str(out)])
     assert r.exit_code == 2 and "more than 9 views" in r.stderr
+
+
+def test_detection_report_gives_recall_by_size_and_occlusion():
+    from dvmcli.eval.metrics import ranked_boxes
+
+    I = np.eye(3).tolist()
+
+    def res(pid, top, proposals):
+        return {"id": pid, "rotation": {"matrix": I}, "translation": {"direction": [0, 0, 1]},
+                "bbox": {"xyxy": top, "source": "detector",
+                         "proposals": [{"xyxy": b, "score": 0.1} for b in proposals]}}  # fmt: skip
+
+    far = [300, 300, 310, 310]
+    gts = [  # a 40 px object hit at once, a 60 px one found fifth, a 120 px one never found
+        {"id": "a", "R_delta": I, "t_query": [0, 0, 1], "bbox": [0, 0, 40, 40], "occlusion": 0.1},
+        {"id": "b", "R_delta": I, "t_query": [0, 0, 1], "bbox": [0, 0, 60, 60], "occlusion": 0.5},
+        {"id": "c", "R_delta": I, "t_query": [0, 0, 1], "bbox": [0, 0, 120, 120]},
+    ]
+    results = [
+        res("a", [0, 0, 40, 40], [[0, 0, 40, 40], far]),  # the answer repeated among its proposals
+        res("b", far, [far, far, far, [0, 0, 60, 60]]),
+        res("c", far, [far] * 12),
+    ]
+    assert ranked_boxes(results[0]["bbox"]) == [[0, 0, 40, 40], far]
+    d = score(results, gts)["detection"]
+    assert d["n"] == 3 and d["hit_rate@0.5"] == pytest.approx(1 / 3) == d["recall@1"]
+    assert d["recall@5"] == pytest.approx(2 / 3) == d["recall@10"]
+    assert set(d["by_size_px"]) == {"<48", "48-96", ">96"}
+    assert d["by_size_px"]["48-96"]["recall@5"] == 1.0 and d["by_size_px"]["48-96"]["recall@1"] == 0.0
+    assert d["by_size_px"][">96"]["recall@10"] == 0.0
+    assert set(d["by_occlusion"]) == {"0-0.3", "0.3-0.7"}  # only where the ground truth gives it
+    assert d["by_occlusion"]["0-0.3"]["hit_rate@0.5"] == 1.0
+    assert d["translation_direction_deg"] == 0.0
+    given = [dict(r, bbox={**r["bbox"], "source": "given"}) for r in results]
+    assert score(given, gts)["detection"] is None  # given boxes are not the detector's

@@ -20,7 +20,8 @@ from dvmcli.detect.verify import (
     verify_tensor,
 )
 from dvmcli.errors import WeightsError
-from dvmcli.train.detector import _augment, train_verifier, verifier_items, verifier_loss
+from dvmcli.train.detector import train_verifier, verifier_items, verifier_loss
+from dvmcli.train.detector.verifier import _augment
 
 S = VERIFY_SIZE
 

@@ -117,6 +117,18 @@ def _image(x: ImageLike, what: str) -> tuple[np.ndarray, str]:
     return load_image(x), str(x)
 
 
+@dataclass(frozen=True)
+class _Pair:
+    """The two images of one estimate, read, with their intrinsics."""
+
+    ref: np.ndarray  # (H, W, 3) uint8 RGB
+    ref_name: str  # path, or "<array>"
+    query: np.ndarray  # (H, W, 3) uint8 RGB
+    query_name: str
+    K: np.ndarray  # (3, 3) query intrinsics
+    K_ref: np.ndarray  # (3, 3) reference intrinsics
+
+
 # Which detector takes which option, and the flag that sets it (an option a detector ignores is an error).
 DETECTOR_OPTIONS = {
     "lite": frozenset({"ranking", "weights", "second_stage"}),
@@ -238,12 +250,42 @@ class Estimator:
         """
         t0 = time.perf_counter()
         warnings: list[str] = []
+        if prompt is not None and not str(prompt).strip():
+            raise InputError("prompt is empty; give a short description of the object or leave it out")
+        if ref_depth is not None and not (np.isfinite(ref_depth) and ref_depth > 0):
+            raise InputError(f"ref_depth must be a positive number, got {ref_depth}")
+        pair = self._read_pair(ref, query, K, K_ref, warnings)
+        R_r = parse_rotation(ref_rotation) if ref_rotation is not None else None
+
+        td = time.perf_counter()
+        rbox, box, detector = self._detect(pair, prompt, bbox, ref_bbox, warnings)
+        tr = time.perf_counter()
+        dR, confidence, source = self._rotate(pair, rbox, box, warnings)
+        t1 = time.perf_counter()
+        trans = estimate_translation(box.xyxy, pair.K, rbox.xyxy, pair.K_ref, ref_depth)
+        if ref_depth is not None and box.source == "full-image":
+            warnings.append("depth from box ratio is unreliable without a query box")
+
+        timings = {"detect": (tr - td) * 1e3, "rotation": (t1 - tr) * 1e3,
+                   "total": (time.perf_counter() - t0) * 1e3}  # fmt: skip
+        model = {"rotation": self.rotation.name, "weights": self.rotation.weights_name,
+                 "sha256": self.rotation.sha256, "detector": detector}  # fmt: skip
+        if source is not None:
+            model["rotation_source"] = source
+        return PoseResult(
+            id=str(id), ref=pair.ref_name, query=pair.query_name, delta_R=dR,
+            query_rotation=None if R_r is None else dR @ R_r,
+            translation=trans, bbox=box, ref_bbox=rbox, confidence=confidence,
+            timings_ms=timings if self.config.record_timings else dict.fromkeys(timings, 0.0),
+            model=model, K=pair.K, K_ref=pair.K_ref, ref_rotation=R_r, warnings=tuple(warnings),
+        )  # fmt: skip
+
+    def _read_pair(self, ref: ImageLike, query: ImageLike, K: Any, K_ref: Any, warnings: list[str]) -> _Pair:
+        """Both images and their intrinsics (defaults said in ``warnings``)."""
         ref_img, ref_name = _image(ref, "reference")
         q_img, q_name = _image(query, "query")
         qh, qw = q_img.shape[:2]
         rh, rw = ref_img.shape[:2]
-        if prompt is not None and not str(prompt).strip():
-            raise InputError("prompt is empty; give a short description of the object or leave it out")
         Kq = parse_K(K, what="K") if K is not None else None
         Kr = parse_K(K_ref, what="K_ref") if K_ref is not None else None
         if Kq is None:
@@ -255,66 +297,45 @@ class Estimator:
             else:
                 Kr = default_K(rw, rh)
                 warnings.append(f"no K for the reference: assumed focal {Kr[0, 0]:g} px at the image centre")
-        R_r = parse_rotation(ref_rotation) if ref_rotation is not None else None
-        if ref_depth is not None and not (np.isfinite(ref_depth) and ref_depth > 0):
-            raise InputError(f"ref_depth must be a positive number, got {ref_depth}")
+        return _Pair(ref_img, ref_name, q_img, q_name, Kq, Kr)
 
-        # Detection: the reference box first, since a detector ranks query proposals against it.
-        td = time.perf_counter()
+    def _detect(
+        self, pair: _Pair, prompt, bbox, ref_bbox, warnings: list[str]
+    ) -> tuple[Detection, Detection, str]:
+        """The reference's box, then the query's (a detector ranks query proposals against the
+        reference), and the name of what gave the query box."""
+        rh, rw = pair.ref.shape[:2]
         if ref_bbox is not None:
             rbox_xyxy = check_box_in_image(parse_box(ref_bbox, "ref_bbox"), rw, rh, "ref_bbox")
             rbox = Detection(rbox_xyxy, 1.0, None, "given")
         else:
-            rbox = self._reference_box(ref_img, prompt, warnings)
+            rbox = self._reference_box(pair.ref, prompt, warnings)
         if bbox is not None:
             detector = "given"
-            box = self._detector(detector)(q_img, box=parse_box(bbox, "bbox"))
+            box = self._detector(detector)(pair.query, box=parse_box(bbox, "bbox"))
         else:
             detector = self.config.detector or self.config.default_detector
             ref_xyxy = None if rbox.source == "full-image" else rbox.xyxy
-            box = self._detector(detector)(q_img, prompt=prompt, reference=ref_img, reference_box=ref_xyxy)
+            box = self._detector(detector)(
+                pair.query, prompt=prompt, reference=pair.ref, reference_box=ref_xyxy
+            )
             warnings.extend(box.warnings)
-        detect_ms = (time.perf_counter() - td) * 1e3
         if box.source == "full-image":
             warnings.append("no query box: the whole query image was used as the object crop")
+        return rbox, box, detector
 
-        # Crops and rotation.
-        tr = time.perf_counter()
-        s = self.config.crop_scale
-        ref_crop, ref_cp = self.crop(ref_img, rbox.xyxy, s)
-        q_crop, q_cp = self.crop(q_img, box.xyxy, s)
-        est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(Kr), q_cp.crop_K(Kq))
-        rotation_ms = (time.perf_counter() - tr) * 1e3
+    def _rotate(self, pair: _Pair, rbox: Detection, box: Detection, warnings: list[str]):
+        """Crops and the rotation backend: ``(delta_R (3, 3), confidence, source)``, finite always."""
+        ref_crop, ref_cp = self.crop(pair.ref, rbox.xyxy)
+        q_crop, q_cp = self.crop(pair.query, box.xyxy)
+        est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(pair.K_ref), q_cp.crop_K(pair.K))
         warnings.extend(est.warnings)
         dR = np.asarray(est.delta_R, dtype=np.float64)
         confidence = float(est.confidence) if np.isfinite(est.confidence) else 0.0
         if not np.all(np.isfinite(dR)):
             dR, confidence = np.eye(3), 0.0
             warnings.append("rotation backend returned non-finite values; identity reported")
-
-        trans = estimate_translation(box.xyxy, Kq, rbox.xyxy, Kr, ref_depth)
-        if ref_depth is not None and box.source == "full-image":
-            warnings.append("depth from box ratio is unreliable without a query box")
-        total_ms = (time.perf_counter() - t0) * 1e3
-        model = {
-            "rotation": self.rotation.name,
-            "weights": self.rotation.weights_name,
-            "sha256": self.rotation.sha256,
-            "detector": detector,
-        }
-        if est.source is not None:
-            model["rotation_source"] = est.source
-        return PoseResult(
-            id=str(id), ref=ref_name, query=q_name, delta_R=dR,
-            query_rotation=None if R_r is None else dR @ R_r,
-            translation=trans, bbox=box, ref_bbox=rbox, confidence=confidence,
-            timings_ms=(
-                {"detect": detect_ms, "rotation": rotation_ms, "total": total_ms}
-                if self.config.record_timings
-                else {"detect": 0.0, "rotation": 0.0, "total": 0.0}
-            ),
-            model=model, K=Kq, K_ref=Kr, ref_rotation=R_r, warnings=tuple(warnings),
-        )  # fmt: skip
+        return dR, confidence, est.source
 
     def estimate_multi(
         self,

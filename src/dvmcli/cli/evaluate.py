@@ -141,19 +141,32 @@ def _print_boxes(rep: dict, gt_rep: dict | None) -> None:
     from rich.table import Table
 
     t = Table(title="detected boxes" + (" vs the given ones" if gt_rep else ""))
-    for col in ("boxes", "hit rate (IoU>=0.5)", "mean IoU", "t direction deg", "rotation mean deg", "median"):
+    cols = ("boxes", "pairs", "hit rate (IoU>=0.5)", "mean IoU", "recall@5", "recall@10", "t direction deg",
+            "rotation mean deg", "median")  # fmt: skip
+    for col in cols:
         t.add_column(col)
     det = rep.get("detection") or {}
 
-    def row(label, r, d):
-        td = r.get("translation_direction_deg") or {}
-        t.add_row(label, f"{d['hit_rate@0.5']:.3f}" if d else "-", f"{d['mean_iou']:.3f}" if d else "-",
-                  f"{td['mean_deg']:.2f}" if td else "-", f"{r['method']['mean_deg']:.1f}",
-                  f"{r['method']['median_deg']:.1f}")  # fmt: skip
+    def cell(d, key, fmt=".3f"):
+        return "-" if not d or d.get(key) is None else f"{d[key]:{fmt}}"
 
-    row("detected", rep, det)
+    def row(label, d, r=None):
+        if r is not None:  # a whole run: its own translation and rotation errors
+            td = (r.get("translation_direction_deg") or {}).get("mean_deg")
+            rot = (f"{r['method']['mean_deg']:.1f}", f"{r['method']['median_deg']:.1f}")
+        else:  # a bin of the detected boxes
+            td, rot = (d or {}).get("translation_direction_deg"), ("", "")
+        td = "-" if td is None else f"{td:.2f}"
+        t.add_row(label, str(d["n"]) if d else "-", cell(d, "hit_rate@0.5"), cell(d, "mean_iou"),
+                  cell(d, "recall@5"), cell(d, "recall@10"), td, *rot)  # fmt: skip
+
+    row("detected", det, rep)
+    for name, d in det.get("by_size_px", {}).items():
+        row(f"  object {name} px", d)
+    for name, d in det.get("by_occlusion", {}).items():
+        row(f"  occlusion {name}", d)
     if gt_rep is not None:
-        row("given", gt_rep, None)
+        row("given", None, gt_rep)
     _console().print(t)
 
 

@@ -13,7 +13,9 @@ import torch
 
 from dvmcli.geometry import geodesic_angle_deg
 
-__all__ = ["box_iou", "rotation_error_deg", "score", "summarise", "symmetric_rotation_error_deg"]
+__all__ = [
+    "box_iou", "ranked_boxes", "rotation_error_deg", "score", "summarise", "symmetric_rotation_error_deg",
+]  # fmt: skip
 
 
 def rotation_error_deg(R_pred, R_gt) -> float:
@@ -76,6 +78,49 @@ def _by_angle(paired: list[tuple[float, float]]) -> dict:
     return out
 
 
+RECALL_AT = (1, 5, 10)  # recall@k of the detector's ranked boxes
+# By the true box's longer side in pixels, and by the share of the object hidden.
+SIZE_BINS = (("<48", 0.0, 48.0), ("48-96", 48.0, 96.0), (">96", 96.0, math.inf))
+OCCLUSION_BINS = (("0-0.3", 0.0, 0.3), ("0.3-0.7", 0.3, 0.7), (">0.7", 0.7, 1.01))
+
+
+def ranked_boxes(bbox: dict) -> list[list[float]]:
+    """A result's boxes best first: the answer, then its other ``proposals`` (ranked by the
+    detector), without repeating the answer."""
+    top = [float(v) for v in bbox["xyxy"]]
+    rest = [[float(v) for v in p["xyxy"]] for p in bbox.get("proposals", ())]
+    return [top] + [b for b in rest if not np.allclose(b, top)]
+
+
+def _detection_report(rows: list[dict]) -> dict | None:
+    """Hit rate, mean IoU, recall@k and the translation direction error of detected boxes,
+    over all pairs and by the true box's size and, where the ground truth gives it, by
+    occlusion. ``rows``: ``{"ious": [IoU of each ranked box], "size", "occlusion", "tdir"}``."""
+    if not rows:
+        return None
+
+    def summary(sel: list[dict]) -> dict:
+        out = {
+            "n": len(sel),
+            "mean_iou": float(np.mean([r["ious"][0] for r in sel])),
+            "hit_rate@0.5": float(np.mean([r["ious"][0] >= 0.5 for r in sel])),
+        }
+        for k in RECALL_AT:
+            out[f"recall@{k}"] = float(np.mean([max(r["ious"][:k]) >= 0.5 for r in sel]))
+        t = [r["tdir"] for r in sel if r["tdir"] is not None]
+        out["translation_direction_deg"] = float(np.mean(t)) if t else None
+        return out
+
+    rep = summary(rows)
+    rep["by_size_px"] = {name: summary(sel) for name, lo, hi in SIZE_BINS
+                         if (sel := [r for r in rows if lo <= r["size"] < hi])}  # fmt: skip
+    occ = [r for r in rows if r["occlusion"] is not None]
+    if occ:
+        rep["by_occlusion"] = {name: summary(sel) for name, lo, hi in OCCLUSION_BINS
+                               if (sel := [r for r in occ if lo <= r["occlusion"] < hi])}  # fmt: skip
+    return rep
+
+
 def _confidence_report(confs: list[float], errors: list[float]) -> dict | None:
     """Does confidence predict error? Spearman correlation (negative is good) and
     the error of the most confident half against the least confident half."""
@@ -98,16 +143,17 @@ def _confidence_report(confs: list[float], errors: list[float]) -> dict | None:
 def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> dict:
     """Score result records against ground-truth records (matched by ``id``).
 
-    ``gts`` rows: ``{"id", "R_delta", "t_query"?, "bbox"?, "object"?, "R_ref"?,
-    "R_query"?, "symmetries"?}``. ``symmetric``: ``"ignore"`` (plain error),
-    ``"exclude"`` (drop pairs of objects with symmetries) or ``"aware"`` (min over
-    symmetries). Results without a matching ground truth are ignored; a ground
-    truth without a successful result counts as a failure.
+    ``gts`` rows: ``{"id", "R_delta", "t_query"?, "bbox"?, "occlusion"?, "object"?, "R_ref"?,
+    "R_query"?, "symmetries"?}`` (``occlusion``: the share of the object hidden, in [0, 1]).
+    Detected boxes (any but ``given``) are scored by :func:`_detection_report`.
+    ``symmetric``: ``"ignore"`` (plain error), ``"exclude"`` (drop pairs of objects with
+    symmetries) or ``"aware"`` (min over symmetries). Results without a matching ground
+    truth are ignored; a ground truth without a successful result counts as a failure.
     """
     if symmetric not in ("ignore", "exclude", "aware"):
         raise ValueError(f"unknown symmetric mode {symmetric!r}; valid: aware, exclude, ignore")
     by_id = {str(r["id"]): r for r in results}
-    method, identity, identity_scored, tdir, ious, timings = [], [], [], [], [], []
+    method, identity, identity_scored, tdir, boxes, timings = [], [], [], [], [], []
     paired: list[tuple[float, float]] = []  # (true angle, method error) per scored pair
     confs: list[float] = []
     per_obj: dict[str, list[float]] = {}
@@ -138,10 +184,15 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
         paired.append((rotation_error_deg(R_gt, np.eye(3)), e))
         confs.append(float(r.get("confidence", 0.0)))
         per_obj.setdefault(str(g.get("object", "all")), []).append(e)
+        t_err = None
         if g.get("t_query") is not None:
-            tdir.append(direction_error_deg(r["translation"]["direction"], g["t_query"]))
+            t_err = direction_error_deg(r["translation"]["direction"], g["t_query"])
+            tdir.append(t_err)
         if g.get("bbox") is not None and r.get("bbox", {}).get("source") != "given":
-            ious.append(box_iou(r["bbox"]["xyxy"], g["bbox"]))
+            gb = [float(v) for v in g["bbox"]]
+            boxes.append({"ious": [box_iou(b, gb) for b in ranked_boxes(r["bbox"])],
+                          "size": max(gb[2] - gb[0], gb[3] - gb[1]), "occlusion": g.get("occlusion"),
+                          "tdir": t_err})  # fmt: skip
         if "timings_ms" in r:
             timings.append(r["timings_ms"])
     rep = {
@@ -153,15 +204,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
         "failed_ids": failures[:50],
         "excluded_symmetric": excluded,
         "translation_direction_deg": summarise(tdir) if tdir else None,
-        "detection": (
-            {
-                "n": len(ious),
-                "mean_iou": float(np.mean(ious)),
-                "hit_rate@0.5": float(np.mean(np.asarray(ious) >= 0.5)),
-            }
-            if ious
-            else None
-        ),
+        "detection": _detection_report(boxes),
         "per_object": {k: summarise(v) for k, v in sorted(per_obj.items())},
         "by_true_angle": _by_angle(paired),
         "confidence": _confidence_report(confs, method),
