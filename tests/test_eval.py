@@ -310,3 +310,20 @@ def test_detection_report_gives_recall_by_size_and_occlusion():
     assert d["translation_direction_deg"] == 0.0
     given = [dict(r, bbox={**r["bbox"], "source": "given"}) for r in results]
     assert score(given, gts)["detection"] is None  # given boxes are not the detector's
+
+
+def test_auroc_against_scipy_and_the_score_report():
+    from scipy.stats import mannwhitneyu
+
+    from dvmcli.eval.metrics import _score_report, auroc
+
+    rng = np.random.default_rng(0)
+    s, y = rng.uniform(size=50).round(1), rng.uniform(size=50) < 0.4  # rounded: ties
+    u = mannwhitneyu(s[y], s[~y]).statistic
+    assert auroc(s, y) == pytest.approx(u / (y.sum() * (~y).sum()))
+    assert auroc([0.1, 0.9], [False, True]) == 1.0 and auroc([0.9, 0.1], [False, True]) == 0.0
+    assert auroc([0.5, 0.5], [True, True]) is None  # one class only
+    rep = _score_report([0.05, 0.3, 0.3, 0.8], [False, True, False, True])
+    assert rep["auroc_hit"] == pytest.approx(0.875)
+    assert rep["by_score"] == {"0-0.1": {"n": 1, "hit_rate": 0.0}, "0.25-0.5": {"n": 2, "hit_rate": 0.5},
+                               "0.75-1": {"n": 1, "hit_rate": 1.0}}  # fmt: skip

@@ -168,6 +168,10 @@ def _print_boxes(rep: dict, gt_rep: dict | None) -> None:
     if gt_rep is not None:
         row("given", None, gt_rep)
     _console().print(t)
+    auc = (det.get("score") or {}).get("auroc_hit")
+    if auc is not None:
+        bins = ", ".join(f"{k}: {v['hit_rate']:.2f} ({v['n']})" for k, v in det["score"]["by_score"].items())
+        _console().print(f"bbox.score tells hits from misses with AUROC {auc:.3f}; hit rate by score: {bins}")
 
 
 def _eval_references(folder: Path, max_refs: int, n: int, seed: int, output: Path, name, est) -> None:

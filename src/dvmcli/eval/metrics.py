@@ -92,6 +92,34 @@ def ranked_boxes(bbox: dict) -> list[list[float]]:
     return [top] + [b for b in rest if not np.allclose(b, top)]
 
 
+SCORE_BINS = (0.0, 0.1, 0.25, 0.5, 0.75, 1.01)  # of bbox.score, for its reliability table
+
+
+def auroc(scores, positive) -> float | None:
+    """Area under the ROC curve of ``scores`` for telling ``positive`` from the rest (ties count
+    half; the Mann-Whitney U statistic); None without both classes."""
+    from scipy.stats import rankdata
+
+    s, y = np.asarray(scores, float), np.asarray(positive, bool)
+    n1, n0 = int(y.sum()), int((~y).sum())
+    if not n1 or not n0:
+        return None
+    ranks = rankdata(s)
+    return float((ranks[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def _score_report(scores: list[float], hits: list[bool]) -> dict:
+    """Does ``bbox.score`` say when the box is wrong? The AUROC of hit against miss, and the hit
+    rate in bins of the score (a calibrated score has a hit rate inside its bin)."""
+    s, h = np.asarray(scores, float), np.asarray(hits, bool)
+    bins = {}
+    for lo, hi in zip(SCORE_BINS[:-1], SCORE_BINS[1:], strict=True):
+        sel = (s >= lo) & (s < hi)
+        if sel.any():
+            bins[f"{lo:g}-{min(hi, 1):g}"] = {"n": int(sel.sum()), "hit_rate": float(h[sel].mean())}
+    return {"auroc_hit": auroc(s, h), "by_score": bins}
+
+
 def _detection_report(rows: list[dict]) -> dict | None:
     """Hit rate, mean IoU, recall@k and the translation direction error of detected boxes,
     over all pairs and by the true box's size and, where the ground truth gives it, by
@@ -112,6 +140,7 @@ def _detection_report(rows: list[dict]) -> dict | None:
         return out
 
     rep = summary(rows)
+    rep["score"] = _score_report([r["score"] for r in rows], [r["ious"][0] >= 0.5 for r in rows])
     rep["by_size_px"] = {name: summary(sel) for name, lo, hi in SIZE_BINS
                          if (sel := [r for r in rows if lo <= r["size"] < hi])}  # fmt: skip
     occ = [r for r in rows if r["occlusion"] is not None]
@@ -192,7 +221,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
             gb = [float(v) for v in g["bbox"]]
             boxes.append({"ious": [box_iou(b, gb) for b in ranked_boxes(r["bbox"])],
                           "size": max(gb[2] - gb[0], gb[3] - gb[1]), "occlusion": g.get("occlusion"),
-                          "tdir": t_err})  # fmt: skip
+                          "tdir": t_err, "score": float(r["bbox"].get("score", 0.0))})  # fmt: skip
         if "timings_ms" in r:
             timings.append(r["timings_ms"])
     rep = {
