@@ -109,7 +109,13 @@ def test_pairs_that_share_a_reference_are_grouped_in_order():
     items.append(("p6", DuplicateId("p6", items[-2][1])))
     groups = group_by_reference(items, max_group=2)
     assert [[pid for pid, _ in g] for g in groups] == [
-        ["p0", "p1"], ["p2"], ["p3"], ["bad"], ["p5", "p6"], ["p7"], ["p6"]
+        ["p0", "p1"],
+        ["p2"],
+        ["p3"],
+        ["bad"],
+        ["p5", "p6"],
+        ["p7"],
+        ["p6"],
     ]  # another box is another reference crop; an unreadable line or a duplicate stands alone
     assert [it for g in groups for it in g] == items
     assert group_by_reference([]) == []

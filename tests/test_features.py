@@ -47,7 +47,7 @@ needs_wheels = pytest.mark.skipif(
 )
 
 
-def test_registries_list_the_issue_names():
+def test_registries_list_every_named_backend():
     assert set(EXTRACTORS.names()) == {"xfeat", "aliked-n16", "aliked-n16rot", "aliked-t16", "disk", "sift"}
     assert set(MATCHERS.names()) == {"lighterglue", "lightglue", "mnn"}
     with pytest.raises(ValueError, match="valid names: aliked-n16, aliked-n16rot"):

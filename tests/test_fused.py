@@ -290,3 +290,24 @@ def test_matching_estimate_returns_the_matches_it_solved_from():
     assert p0.shape == p1.shape and p0.shape[1] == 2 and len(p0) == be.last_stats.matches >= 8
     np.testing.assert_allclose(p0, p1, atol=1.0)  # the same image twice: every match in place
     np.testing.assert_allclose(be(img, img.copy(), K, K).delta_R, est_.delta_R)
+
+
+def test_a_detected_box_scales_the_confidence_by_its_calibrated_score():
+    from dvmcli.api import Estimator
+    from dvmcli.detect import Detection
+
+    e = Estimator.from_pretrained(rotation="matching", features="xfeat")
+    img = textured(200, seed=5)
+    sure = e(img, img.copy(), bbox=(40, 40, 160, 160), ref_bbox=(40, 40, 160, 160))
+    assert sure.confidence > 0.9
+
+    def detector(score, calibrated):
+        return lambda image, **_: Detection(
+            (40.0, 40.0, 160.0, 160.0), score, None, "detector", calibrated=calibrated
+        )
+
+    e._detectors["lite"] = detector(0.3, True)
+    res = e(img, img.copy(), ref_bbox=(40, 40, 160, 160))
+    assert res.confidence == pytest.approx(0.3 * sure.confidence)
+    e._detectors["lite"] = detector(0.3, False)  # a score that is no probability leaves it alone
+    assert e(img, img.copy(), ref_bbox=(40, 40, 160, 160)).confidence == pytest.approx(sure.confidence)

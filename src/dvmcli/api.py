@@ -51,7 +51,7 @@ class PoseResult:
     translation: TranslationEstimate  # query object centre, query camera frame
     bbox: Detection  # query box, query pixels
     ref_bbox: Detection  # reference box, reference pixels
-    confidence: float  # in [0, 1]
+    confidence: float  # in [0, 1]: the rotation's, times the box's score where a calibrated detector found it
     timings_ms: dict[str, float]  # detect, rotation, total
     model: dict[str, Any]  # rotation, weights, sha256, detector
     K: np.ndarray  # (3,3) query intrinsics used
@@ -261,6 +261,8 @@ class Estimator:
         rbox, box, detector = self._detect(pair, prompt, bbox, ref_bbox, warnings)
         tr = time.perf_counter()
         dR, confidence, source = self._rotate(pair, rbox, box, warnings)
+        if box.source == "detector" and box.calibrated:
+            confidence *= box.score  # right only if the box is on the object
         t1 = time.perf_counter()
         trans = estimate_translation(box.xyxy, pair.K, rbox.xyxy, pair.K_ref, ref_depth)
         if ref_depth is not None and box.source == "full-image":

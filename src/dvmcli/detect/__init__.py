@@ -35,6 +35,7 @@ class Detection:
     source: str  # "given" | "detector" | "full-image" (CONTRACT.md)
     proposals: tuple[dict, ...] = ()  # ranked candidates {"xyxy", "score", "similarity"}, best first
     warnings: tuple[str, ...] = ()  # what the detector could not do (ungrounded prompt words, ...)
+    calibrated: bool = False  # score is a probability that the box is on the object (the lite detector's)
 
     def to_dict(self) -> dict:
         d = {

@@ -103,6 +103,11 @@ class LiteConfig:
     whole_image_min_score: float = 0.5
     ranking: str = "both"  # "both", "prompt" (objectness + colour) or "reference" (its features only)
     min_score: float = 0.05  # below this ranking probability: no detection, the whole image is used
+    # Below this bbox.score a warning says the object may be misdetected. The score is a probability
+    # that the box is on the object (the rankers' and the fusion's logistic outputs, fitted on
+    # held-out scenes), so below 0.5 a miss is likelier than a hit; the estimate's confidence is
+    # multiplied by it too (Detection.calibrated).
+    unsure_score: float = 0.5
     keep: int = 10  # proposals reported in the result (best first)
     threads: int | None = None  # torch threads; None leaves torch's setting
 
@@ -691,4 +696,8 @@ class LiteDetector:
                              props, tuple(warnings))  # fmt: skip
         sim = float(feats[best, self.similarity_index]) if reference is not None else None
         xyxy = tuple(float(v) for v in boxes[best])
-        return Detection(xyxy, float(p[best]), sim, "detector", props, tuple(warnings))
+        if p[best] < self.config.unsure_score:
+            warnings.append(
+                f"the object may be misdetected: the box's score {p[best]:.2f} < {self.config.unsure_score}"
+            )
+        return Detection(xyxy, float(p[best]), sim, "detector", props, tuple(warnings), calibrated=True)

@@ -246,6 +246,7 @@ class FeatureMatching:
     def estimate(self, ref_crop, query_crop, K_ref, K_query) -> tuple[RotationEstimate, tuple]:
         """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
         ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
+
         def runs():
             for i in range(len(self.stages)):
                 run = self._stage(*self.stage(i), ref_crop, query_crop, K_ref, K_query)
