@@ -50,20 +50,21 @@ def stage_ms(s: dict, reference_cached: bool = False) -> float:
     return sum(v for k, v in ms.items() if not (reference_cached and k == "extract_ref"))
 
 
-def _first(row: dict) -> tuple[MatchStats, float, int, int]:
+def _first(row: dict) -> tuple[MatchStats, float, int, float]:
     """The gate's inputs for ``row``: first-stage stats, confidence, keypoint budget and the
-    smaller crop's side as the default sizes it (the probe's crops were all 512 px)."""
+    smaller crop's share of the full size as the default sizes it (the probe's crops were all
+    512 px)."""
     s = row["stages"][0]
     crop_px = min(working_size(side, DEFAULT_INPUT_SIZE) for side in row["crop_side_px"])
     stats = MatchStats(tuple(s["kp"]), s["matches"], s["inliers"], s["model"])
-    return stats, s["conf"], DEFAULT_MAX_KEYPOINTS, crop_px
+    return stats, s["conf"], DEFAULT_MAX_KEYPOINTS, crop_px / DEFAULT_INPUT_SIZE
 
 
 RULES: dict[str, Callable[[dict], bool]] = {
     "always (before the gate)": lambda r: r["stages"][0]["conf"] < CASCADE_STOP,
     "never": lambda r: False,
     "the gate (GATE)": lambda r: second_stage_can_help(*_first(r)),
-    "the gate, keypoints only": lambda r: second_stage_can_help(*_first(r)[:3], DEFAULT_INPUT_SIZE),
+    "the gate, keypoints only": lambda r: second_stage_can_help(*_first(r)[:3], 1.0),
 }
 for n in (10, 20, 40, 60, 80, 120):
     RULES[f"first-stage matches >= {n}"] = lambda r, n=n: (

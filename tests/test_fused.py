@@ -197,7 +197,9 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
     out = be(flat, flat + 1, K, K)  # no texture: the gate keeps the second stage from running
     assert calls == [] and out.confidence == 0.0
     # With the gate open, both stages run where XFeat is unsure; the identity with confidence 0.
-    be = FeatureMatching(features="xfeat,aliked-n16", gate=CascadeGate(min_keypoint_share=0.0, min_crop_px=0))
+    be = FeatureMatching(
+        features="xfeat,aliked-n16", gate=CascadeGate(min_keypoint_share=0.0, min_crop_share=0.0)
+    )
     calls = spy_on_second(be)
     out = be(flat, flat + 1, K, K)
     assert len(calls) == 2 and out.confidence == 0.0
@@ -216,11 +218,11 @@ def test_the_gate_needs_a_full_keypoint_budget_and_full_size_crops():
     from dvmcli.rotation.matching import CASCADE_STOP, GATE, MatchStats, second_stage_can_help
 
     full = MatchStats((1024, 1024), 30, 12, "essential")
-    assert second_stage_can_help(full, 0.05, 1024, 512)
-    assert not second_stage_can_help(full, CASCADE_STOP, 1024, 512)  # the first stage was sure
-    assert not second_stage_can_help(full, 0.05, 1024, 511)  # an object too small for the full size
-    assert not second_stage_can_help(MatchStats((1024, 1023), 30, 12, "essential"), 0.05, 1024, 512)
-    assert second_stage_can_help(MatchStats((600, 700), 0, 0, "none"), 0.0, 1024, 512,
+    assert second_stage_can_help(full, 0.05, 1024, 1.0)
+    assert not second_stage_can_help(full, CASCADE_STOP, 1024, 1.0)  # the first stage was sure
+    assert not second_stage_can_help(full, 0.05, 1024, 480 / 512)  # an object too small for the full size
+    assert not second_stage_can_help(MatchStats((1024, 1023), 30, 12, "essential"), 0.05, 1024, 1.0)
+    assert second_stage_can_help(MatchStats((600, 700), 0, 0, "none"), 0.0, 1024, 1.0,
                                  replace(GATE, min_keypoint_share=0.5))  # fmt: skip
 
 

@@ -97,24 +97,25 @@ class CascadeGate:
     # there the second extractor found no answer either, while every answer it added on
     # the real photo sets came where the first one had filled its budget.
     min_keypoint_share: float = 1.0
-    # ... and both crops are at least this many pixels on a side. Crops are sized by their
-    # object (FeatureMatching.crop_size), so a smaller crop is an object too small to show
-    # the detail the second extractor needs (at most 4x upsampled: under 128 image px).
-    min_crop_px: int = 512
+    # ... and both crops are at least this share of the full working size. Crops are sized by
+    # their object (FeatureMatching.crop_size), so a smaller crop is an object too small to
+    # show the detail the second extractor needs (at 512 px and 4x: under 128 image px).
+    min_crop_share: float = 1.0
 
 
 GATE = CascadeGate()
 
 
 def second_stage_can_help(
-    stats: MatchStats, confidence: float, budget: int, crop_px: int, gate: CascadeGate = GATE
+    stats: MatchStats, confidence: float, budget: int, crop_share: float, gate: CascadeGate = GATE
 ) -> bool:
     """Whether a cascade's next stage may run after a stage that saw ``stats`` with ``confidence``.
 
-    ``budget`` is that stage's keypoint budget per crop; ``crop_px`` the smaller crop's
-    side. A stage at least :data:`CASCADE_STOP` confident ends the cascade anyway.
+    ``budget`` is that stage's keypoint budget per crop; ``crop_share`` the smaller crop's
+    side over the full working size. A stage at least :data:`CASCADE_STOP` confident ends
+    the cascade anyway.
     """
-    if confidence >= CASCADE_STOP or crop_px < gate.min_crop_px:
+    if confidence >= CASCADE_STOP or crop_share < gate.min_crop_share:
         return False
     return min(stats.keypoints) >= gate.min_keypoint_share * budget
 
@@ -251,8 +252,8 @@ class FeatureMatching:
             for i in range(len(self.stages)):
                 run = self._stage(*self.stage(i), ref_crop, query_crop, K_ref, K_query)
                 yield run
-                crop_px = min(ref_crop.shape[0], query_crop.shape[0])
-                if not second_stage_can_help(run[2], run[1], self.max_keypoints, crop_px, self.gate):
+                share = min(ref_crop.shape[0], query_crop.shape[0]) / self.input_size
+                if not second_stage_can_help(run[2], run[1], self.max_keypoints, share, self.gate):
                     return
 
         sol, conf, self.last_stats, pts = cascade_pick(runs(), lambda run: run[1])
