@@ -400,6 +400,8 @@ def test_eval_compares_detected_and_given_boxes(scenes, tmp_path):
     assert r.exit_code == 0, r.output
     d = json.loads(rep.read_text())
     assert d["detection"]["n"] == 4 and 0 <= d["detection"]["hit_rate@0.5"] <= 1
+    assert d["detection"]["recall@1"] == d["detection"]["hit_rate@0.5"] <= d["detection"]["recall@10"]
+    assert sum(b["n"] for b in d["detection"]["by_size_px"].values()) == 4
     assert d["given_boxes"]["method"]["n"] == 4 and d["translation_direction_deg"]["n"] == 4
     assert "hit rate" in r.output
 

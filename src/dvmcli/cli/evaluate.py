@@ -140,9 +140,9 @@ def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, p
 def _print_boxes(rep: dict, gt_rep: dict | None) -> None:
     from rich.table import Table
 
-    t = Table(title="detected boxes" + (" vs the given ones" if gt_rep else ""))
-    cols = ("boxes", "pairs", "hit rate (IoU>=0.5)", "mean IoU", "recall@5", "recall@10", "t direction deg",
-            "rotation mean deg", "median")  # fmt: skip
+    title = "detected boxes" + (" vs the given ones" if gt_rep else "")
+    t = Table(title=f"{title} (hit rate: the top box at IoU >= 0.5; R@k: one of the best k)")
+    cols = ("boxes", "pairs", "hit", "IoU", "R@5", "R@10", "t dir deg", "rot deg", "median")
     for col in cols:
         t.add_column(col)
     det = rep.get("detection") or {}
