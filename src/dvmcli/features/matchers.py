@@ -13,7 +13,10 @@ from dvmcli.features.sources import load_weights
 
 __all__ = ["LightGlueMatcher", "MutualNearestNeighbour", "lightglue_checkpoint", "lightglue_state_dict"]
 
-# Architecture of each LightGlue checkpoint (the wheels' files carry no config).
+# Architecture of each LightGlue checkpoint (the wheels' files carry no config). Point pruning
+# (width) is on for all; LighterGlue's adaptive depth stays off although its file has the heads:
+# on (0.95) it moved co3d-apple from 67.27 to 67.88 deg (fox 18.75 -> 17.22, temple 35.26 ->
+# 35.28) and made `dvm eval`'s rotation stage no faster (fox 307 -> 346 ms, temple 319 -> 440).
 _LIGHTGLUE_ARCH = {
     "xfeat-lighterglue": dict(input_dim=64, descriptor_dim=96, n_layers=6, num_heads=1,
                               depth_confidence=-1, width_confidence=0.95),
