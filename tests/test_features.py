@@ -167,7 +167,7 @@ def test_precision_names(monkeypatch):
     with pytest.raises(ValueError, match="valid names: auto, fp32, bf16"):
         compute_dtype("fp16")
     # "auto" follows the CPU: bfloat16 only where it has the instructions
-    import dvmcli.features as features
+    import dvmcli.features.base as features
 
     for native, want in ((True, torch.bfloat16), (False, torch.float32)):
         monkeypatch.setattr(features, "native_bf16", lambda native=native: native)
@@ -179,7 +179,7 @@ def test_precision_reaches_the_networks(monkeypatch):
     assert ex.dtype == torch.bfloat16
     f = ex(textured(128))
     assert f.descriptors.dtype == torch.float32 and f.keypoints.dtype == np.float64  # outputs stay float
-    import dvmcli.features as features
+    import dvmcli.features.base as features
 
     monkeypatch.setattr(features, "native_bf16", lambda: True)
     auto = get_matcher("lighterglue", "xfeat", pretrained=False)

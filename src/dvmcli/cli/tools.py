@@ -79,7 +79,8 @@ def bench(
     from dvmcli.io.images import load_image
 
     if engine in ("batch", "ray"):
-        from dvmcli.batch import bench_engines, example_items
+        from dvmcli.batch import example_items
+        from dvmcli.batch.bench import bench_engines
 
         if engine == "ray":
             from dvmcli.batch.ray_engine import ray_available

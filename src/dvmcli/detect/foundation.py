@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dvmcli.detect import DETECTORS, Detection
+from dvmcli.detect.base import DETECTORS, Detection
 from dvmcli.errors import InputError, WeightsError
 
 __all__ = ["DINOv2Embedder", "FoundationDetector", "PromptProposals", "convert_dinov2_state_dict"]

@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from dvmcli.detect import DETECTORS, Detection
+from dvmcli.detect.base import DETECTORS, Detection
 from dvmcli.detect.maps import (
     IN_CHANNELS,
     STRIDE,

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from dvmcli.errors import InputError, WeightsError
-from dvmcli.features import EXTRACTORS, DenseFeatures, Features, autocast, compute_dtype
+from dvmcli.features.base import EXTRACTORS, DenseFeatures, Features, autocast, compute_dtype
 from dvmcli.features.sources import load_weights
 
 __all__ = ["ALIKEDExtractor", "DISKExtractor", "SIFTExtractor", "XFeatExtractor", "build_module"]

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from dvmcli.errors import WeightsError
-from dvmcli.features import MATCHERS, Features, Matches, compute_dtype
+from dvmcli.features.base import MATCHERS, Features, Matches, compute_dtype
 from dvmcli.features.sources import load_weights
 
 __all__ = ["LightGlueMatcher", "MutualNearestNeighbour", "lightglue_checkpoint", "lightglue_state_dict"]

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from dvmcli.crop import crop_frame_rotation
-from dvmcli.rotation import ROTATIONS, RotationEstimate
+from dvmcli.rotation.base import ROTATIONS, RotationEstimate
 from dvmcli.rotation.checkpoint import load_model
 from dvmcli.rotation.lifting import LiftConfig, lift_pixels, lifted_inliers, solve_with_matches
 from dvmcli.rotation.network import normalise_images

@@ -34,7 +34,7 @@ import torch
 
 from dvmcli.errors import InputError
 from dvmcli.geometry import geodesic_angle_deg
-from dvmcli.rotation import ROTATIONS, RotationEstimate
+from dvmcli.rotation.base import ROTATIONS, RotationEstimate
 
 __all__ = ["FALLBACKS", "FusedRotation", "FusionConfig", "fuse"]
 

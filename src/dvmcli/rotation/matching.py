@@ -18,7 +18,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from dvmcli.rotation import ROTATIONS, RotationEstimate
+from dvmcli.rotation.base import ROTATIONS, RotationEstimate
 from dvmcli.rotation.two_view import solve_rotation
 
 __all__ = [
