@@ -24,7 +24,7 @@ import torch
 from dvmcli.api import Estimator
 from dvmcli.io.images import load_image
 from dvmcli.io.pairs import read_pairs
-from dvmcli.rotation.matching import matching_confidence, second_stage_can_help
+from dvmcli.rotation.matching import MatchStats, matching_confidence, second_stage_can_help
 from dvmcli.rotation.two_view import solve_rotation
 
 
@@ -54,17 +54,13 @@ def profile_pair(est: Estimator, spec) -> dict:
         p0, p1 = f0.keypoints[mm.idx0], f1.keypoints[mm.idx1]
         sol, ms[f"{tag}_solve"] = clock(solve_rotation, p0, p1, Kr, Kq, m.solver, m.threshold_px, m.seed)
         conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(mm))
-        runs.append((len(f0), len(f1), len(mm), 0 if sol is None else sol.n_inliers, conf))
-    from dvmcli.rotation.matching import MatchStats
-
-    st = MatchStats(runs[0][:2], runs[0][2], runs[0][3], "essential")
-    gate, ms["gate"] = clock(
-        second_stage_can_help, st, runs[0][4], m.max_keypoints, min(rc.shape[0], qc.shape[0])
-    )
-    first = sum(
-        ms[k] for k in ("crop_ref", "crop_query", "xfeat_ref", "xfeat_query", "xfeat_match", "xfeat_solve")
-    )
-    second = sum(ms[k] for k in ("aliked_ref", "aliked_query", "aliked_match", "aliked_solve"))
+        runs.append((MatchStats((len(f0), len(f1)), len(mm), 0 if sol is None else sol.n_inliers,
+                                "none" if sol is None else sol.model), conf))  # fmt: skip
+    st, conf0 = runs[0]
+    share = min(rc.shape[0], qc.shape[0]) / m.input_size  # the gate reads the crops' share of the full size
+    gate, ms["gate"] = clock(second_stage_can_help, st, conf0, m.max_keypoints, share)
+    first = sum(v for k, v in ms.items() if k.startswith(("crop", "xfeat")))
+    second = sum(v for k, v in ms.items() if k.startswith("aliked"))
     return {"ms": ms, "gate": bool(gate), "default_ms": first + ms["gate"] + (second if gate else 0.0),
             "sizes": (rc.shape[0], qc.shape[0])}  # fmt: skip
 
