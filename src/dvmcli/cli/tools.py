@@ -79,6 +79,8 @@ def bench(
     from dvmcli.io.images import load_image
 
     if engine in ("batch", "ray"):
+        from dataclasses import replace
+
         from dvmcli.batch import example_items
         from dvmcli.batch.bench import bench_engines
 
@@ -90,8 +92,6 @@ def bench(
         est = _estimator(weights, detector, rotation, device, no_timings, features)  # bad options fail here
         if threads:
             torch.set_num_threads(threads)  # of the one-process run; workers and actors use 1 each
-        from dataclasses import replace
-
         runs = (("local", 1), ("local", workers)) + ((("ray", 1), ("ray", 2)) if engine == "ray" else ())
         rows = []
         for pf in pairs_files or (None,):

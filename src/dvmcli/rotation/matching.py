@@ -248,11 +248,12 @@ class FeatureMatching:
         """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
         ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
 
+        share = min(ref_crop.shape[0], query_crop.shape[0]) / self.input_size  # of the full working size
+
         def runs():
             for i in range(len(self.stages)):
                 run = self._stage(*self.stage(i), ref_crop, query_crop, K_ref, K_query)
                 yield run
-                share = min(ref_crop.shape[0], query_crop.shape[0]) / self.input_size
                 if not second_stage_can_help(run[2], run[1], self.max_keypoints, share, self.gate):
                     return
 
