@@ -25,15 +25,20 @@ from dvmcli.cli.app import _console, _progress, cli
 @click.option("--textured-share", type=click.FloatRange(0, 1), default=0.85, show_default=True,
               help="Share of objects without a texture of their own that get an image texture "
                    "(0: plain colours, the weakly textured case).")  # fmt: skip
+@click.option("--scene-style", type=click.Choice(["studio", "tabletop"]), default="studio",
+              show_default=True,
+              help="studio: square scenes of 2-4 objects on a flat background, twice --size; "
+                   "tabletop: photo-like 640x480 tables of 5-15 objects with shadows, occlusion "
+                   "and a camera model.")  # fmt: skip
 def synth(
-    out_dir, split, objects, views, pairs_per_object, size, scenes, seed, workers, textured_share
+    out_dir, split, objects, views, pairs_per_object, size, scenes, seed, workers, textured_share, scene_style
 ) -> None:
     """Render object-centred views and cluttered scenes with exact ground truth."""
     from dvmcli.synth.dataset import SynthConfig, synthesise
 
     cfg = SynthConfig(split=split, objects=objects, views=views, pairs_per_object=pairs_per_object,
                       size=size, scenes=scenes, seed=seed, workers=workers,
-                      textured_share=textured_share)  # fmt: skip
+                      textured_share=textured_share, scene_style=scene_style)  # fmt: skip
     with _progress() as progress:
         task = progress.add_task(f"rendering {split}", total=None)
 

@@ -168,12 +168,14 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
 @click.option("--init", default=None, help="Start from these lite-detector weights (path or bundled name).")
 @click.option("--cache", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Cache file of the head's inputs: read if it exists, else written.")  # fmt: skip
+@click.option("--working-size", type=click.IntRange(64, 1024), default=320, show_default=True,
+              help="Scenes' longer side for the heads, px; run the detector at the same size.")  # fmt: skip
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
               help="torch threads; 0: default.")  # fmt: skip
 def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs,
                    target_steps, target_pairs, rank_hidden, refine_steps, refine_pairs, verify_steps,
-                   verify_pairs, init, cache, seed, threads) -> None:  # fmt: skip
+                   verify_pairs, init, cache, working_size, seed, threads) -> None:  # fmt: skip
     """Train the lite detector (proposal, appearance, target and refinement heads, verifier,
     rankers) on `dvm synth --scenes`."""
     import torch
@@ -197,7 +199,7 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
                                           seed, init, cache, app_steps, app_pairs, target_steps,
                                           target_pairs, rank_hidden, refine_steps, refine_pairs,
                                           verify_steps=verify_steps, verify_pairs=verify_pairs,
-                                          progress=tick)  # fmt: skip
+                                          working_size=working_size, progress=tick)  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
     _console().print(json.dumps(summary, indent=1))

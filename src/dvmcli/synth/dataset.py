@@ -27,6 +27,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from PIL import Image
 
@@ -53,6 +54,12 @@ BASIC_COLOURS = {  # name -> RGB in [0, 1]; a small table users say in prompts
 }  # fmt: skip
 
 
+SCENE_STYLES = ("studio", "tabletop")
+TABLETOP_SIZE = (640, 480)  # width, height of a tabletop scene, px
+MAX_OCCLUSION = 0.7  # targets hidden more than this are not made into detector pairs
+TABLETOP_SCALES = (0.6, 0.8, 1.0, 1.3)  # object sizes on a table (each one is a body per mesh, so few)
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """What `dvm synth` renders."""
@@ -69,6 +76,14 @@ class SynthConfig:
     roll_deg: float = 10.0  # std of the camera roll
     occluders: bool = True  # sometimes put a distractor in front of the object
     textured_share: float = 0.85  # objects without a texture of their own that get an image texture
+    # "studio": square scenes of 2-4 targets on a flat background, 2 x size px; "tabletop": photo-like
+    # 640x480 scenes (dvmcli.synth.tabletop) of 5-15 objects resting on a textured table, shadows,
+    # occlusion up to 70%, distractors that share a target's colour or shape, a camera model.
+    scene_style: str = "studio"
+
+    def __post_init__(self) -> None:
+        if self.scene_style not in SCENE_STYLES:
+            raise ValueError(f"unknown scene style {self.scene_style!r}; valid: {', '.join(SCENE_STYLES)}")
 
 
 def colour_name(rgb) -> str:
@@ -356,7 +371,9 @@ class _Worker:
     def scene(self, task: int) -> dict:
         """A cluttered scene: 2-4 targets of the split (each with its views' appearance),
         0-2 distractors that are no target, sometimes an occluder, on a procedural or
-        photo background."""
+        photo background (:meth:`tabletop_scene` for ``scene_style="tabletop"``)."""
+        if self.cfg.scene_style == "tabletop":
+            return self.tabletop_scene(task)
         cfg, size = self.cfg, self.cfg.size * 2
         rng = np.random.default_rng([cfg.seed, 2, task])
         K = random_K(rng, size)
@@ -408,6 +425,134 @@ class _Worker:
             "K": K.tolist(),
             "targets": targets,
         }
+
+    def tabletop_scene(self, task: int) -> dict:
+        """A photo-like tabletop (:mod:`dvmcli.synth.tabletop`): 5-15 objects resting on a textured
+        table, 2-4 of them targets; the others are split objects, procedural shapes, or copies of a
+        target's colour or shape on another object; cast shadows; the camera model on top. Each
+        target records its occlusion (1 - visible / unoccluded pixels inside the image)."""
+        from dvmcli.synth import tabletop as tt
+
+        cfg = self.cfg
+        W, H = TABLETOP_SIZE
+        rng = np.random.default_rng([cfg.seed, 6, task])
+        cam = tt.table_camera(rng, W, H, object_px=rng.uniform(30, 100))
+        hits = cam.table_hits()
+        half_side = float(np.nanmax(np.abs(hits[..., :2]))) if np.isfinite(hits).any() else 10.0
+        half_side = min(half_side, 2 * np.linalg.norm(cam.centre)) * rng.uniform(0.5, 1.2)
+        n_total = int(rng.integers(5, 16))
+        n_targets = min(int(rng.integers(2, 5)), len(self.objects))
+        picks = [int(i) for i in rng.choice(len(self.objects), size=n_targets, replace=False)]
+        specs = []  # (asset, look, is_target, index of the target it stands in front of or None)
+        for i in picks:
+            specs.append((self.objects[i], self.look(i), True, None))
+        for k in range(n_targets):
+            if rng.uniform() < 0.6:  # an object right in front of this target: occlusion up to most of it
+                d = self.distractors[rng.integers(len(self.distractors))]
+                specs.append((d, self.appearance(rng, d), False, k))
+        others = [i for i in range(len(self.objects)) if i not in picks]
+        for _ in range(max(0, n_total - len(specs))):
+            u = rng.uniform()
+            if u < 0.3:  # another object in a target's colour or texture
+                d = self.distractors[rng.integers(len(self.distractors))]
+                specs.append((d, specs[int(rng.integers(n_targets))][1], False, None))
+            elif u < 0.5:  # a target's shape in another appearance
+                a = specs[int(rng.integers(n_targets))][0]
+                specs.append((a, self.appearance(rng, a), False, None))
+            elif u < 0.75 and others:
+                j = others[int(rng.integers(len(others)))]
+                specs.append((self.objects[j], self.look(j), False, None))
+            else:
+                d = self.distractors[rng.integers(len(self.distractors))]
+                specs.append((d, self.appearance(rng, d), False, None))
+        obs, meta, placed, world = [], [], {}, []
+        for n, (asset, look, is_target, front_of) in enumerate(specs):
+            scale = float(rng.choice(TABLETOP_SCALES))
+            R_w = random_rotation(rng)
+            if front_of is not None and front_of not in placed:
+                continue
+            for _ in range(60):
+                if front_of is not None:
+                    q, s = placed[front_of]
+                    towards = (cam.centre[:2] - q) / max(np.linalg.norm(cam.centre[:2] - q), 1e-9)
+                    side = np.array([-towards[1], towards[0]])
+                    xy = q + (scale + s) * (rng.uniform(0.35, 0.9) * towards + rng.uniform(-0.5, 0.5) * side)
+                elif placed and rng.uniform() < 0.55:
+                    # Beside an object already there, on the camera's side of it more often than not:
+                    # clutter, contact and occlusion.
+                    q, s = list(placed.values())[int(rng.integers(len(placed)))]
+                    towards = cam.centre[:2] - q
+                    a = math.atan2(towards[1], towards[0]) + math.radians(rng.uniform(-100, 100))
+                    xy = q + rng.uniform(0.55, 1.1) * (scale + s) * np.array([math.cos(a), math.sin(a)])
+                else:
+                    uv = rng.uniform([0.05 * W, 0.2 * H], [0.95 * W, 0.95 * H])
+                    xy = hits[min(int(uv[1]), H - 1), min(int(uv[0]), W - 1), :2]
+                if not np.all(np.isfinite(xy)) or np.abs(xy).max() > 0.9 * half_side:
+                    continue
+                uv = cam.project(np.array([[xy[0], xy[1], 0.0]]))[0]
+                if not (0 <= uv[0] < W and 0 <= uv[1] < H):
+                    continue
+                # Close enough to touch and hide each other, not so close that most of one is inside
+                # another (an occluder may stand closer to its target).
+                if all(
+                    np.linalg.norm(xy - q) > 0.5 * (scale + s)
+                    for m, (q, s) in placed.items()
+                    if m != front_of
+                ):
+                    break
+            else:
+                continue  # no room left: one object fewer
+            placed[n] = (xy, scale)
+            p = tt.rest_on_table(asset.vertices, R_w, scale, xy)
+            world.append((asset.vertices @ R_w.T * scale + p, R_w, p))
+            obs.append({"mesh": asset.obj_path, "R": cam.R_wc @ R_w, "t": cam.R_wc @ p + cam.t_wc,
+                        "scale": scale, **{k: v for k, v in look.items() if k != "colour"}})  # fmt: skip
+            meta.append({"object": asset.name, "target": is_target,
+                         "prompt": prompt_for(asset.name, look.get("colour"), asset.vertices)})  # fmt: skip
+        # Targets first, so their labels are 0..n-1 in the render.
+        order = [i for i, m in enumerate(meta) if m["target"]] + [
+            i for i, m in enumerate(meta) if not m["target"]
+        ]
+        obs, meta, world = [obs[i] for i in order], [meta[i] for i in order], [world[i] for i in order]
+        n_tg = sum(m["target"] for m in meta)
+        el, az = math.radians(rng.uniform(35, 80)), rng.uniform(0, 2 * math.pi)
+        l_world = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        light = random_light(rng)
+        light = Light(direction=tuple(float(v) for v in cam.R_wc @ l_world), colour=light.colour,
+                      ambient=light.ambient, diffuse=light.diffuse, specular=light.specular)  # fmt: skip
+        rgb, labels = self.r.render(obs, cam.K, W, H, light)
+        bg = tt.table_background(rng, cam, self.photos, half_side)
+        shadow = np.zeros((H, W), np.float32)
+        for verts, _, _ in world:
+            sub = verts[:: max(1, len(verts) // 300)]
+            shadow = np.maximum(shadow, tt.cast_shadow_mask(cam, sub, l_world))
+        shadow = cv2.GaussianBlur(shadow, (0, 0), rng.uniform(1.5, 5))
+        bg = bg * (1 - rng.uniform(0.25, 0.6) * shadow[..., None])
+        img = np.where((labels >= 0)[..., None], rgb.astype(np.float32) / 255, bg)
+        img = tt.apply_camera_model(rng, img)
+        path = self.out / "scenes" / f"{task:04d}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(img).save(path)
+        lab = np.where(labels < 0, 0, np.where(labels < n_tg, labels + 1, labels - n_tg + 100))
+        Image.fromarray(lab.astype(np.uint8)).save(path.with_name(f"{task:04d}_labels.png"))
+        # Unoccluded pixels: each target alone, at half resolution (counts x 4).
+        K2 = cam.K.copy()
+        K2[:2] *= 0.5
+        targets = []
+        for i, m in enumerate(meta[:n_tg]):
+            box = mask_box(labels == i)
+            if box is None:
+                continue
+            _, alone = self.r.render([obs[i]], K2, W // 2, H // 2, light)
+            full = max(int((alone == 0).sum()) * 4, 1)
+            visible = int((labels == i).sum())
+            targets.append({"object": m["object"], "prompt": m["prompt"], "bbox": box, "mask_value": i + 1,
+                            "R": obs[i]["R"].tolist(), "t": obs[i]["t"].tolist(), "pixels": visible,
+                            "occlusion": round(float(np.clip(1 - visible / full, 0, 1)), 3),
+                            "object_px": round(max(box[2] - box[0], box[3] - box[1]), 1)})  # fmt: skip
+        return {"id": f"scene-{task:04d}", "image": f"scenes/{task:04d}.png",
+                "masks": f"scenes/{task:04d}_labels.png", "K": cam.K.tolist(), "targets": targets,
+                "style": "tabletop", "objects": len(obs)}  # fmt: skip
 
 
 _W: _Worker | None = None
@@ -495,7 +640,8 @@ def make_scene_pairs(rows: list[dict], scenes: list[dict], cfg: SynthConfig, min
         rng = np.random.default_rng([cfg.seed, 5, int(sc["id"].rsplit("-", 1)[1])])
         for k, tg in enumerate(sc["targets"]):
             views = by_obj.get(tg["object"])
-            if not views or tg.get("pixels", min_pixels) < min_pixels:
+            least = min_pixels if sc.get("style", "studio") == "studio" else min_pixels // 2
+            if not views or tg.get("pixels", least) < least or tg.get("occlusion", 0.0) > MAX_OCCLUSION:
                 continue
             a = views[int(rng.integers(len(views)))]
             pid = f"{sc['id']}-t{k}"
@@ -505,8 +651,11 @@ def make_scene_pairs(rows: list[dict], scenes: list[dict], cfg: SynthConfig, min
                 "K": sc["K"], "K_ref": a["K"], "bbox": tg["bbox"], "ref_bbox": a["bbox"],
                 "ref_rotation": a["R"], "ref_depth": float(a["t"][2]), "object": tg["object"],
             })  # fmt: skip
-            gts.append({"id": pid, "R_delta": (R_q @ R_r.T).tolist(), "t_query": tg["t"], "bbox": tg["bbox"],
-                        "object": tg["object"]})  # fmt: skip
+            gt = {"id": pid, "R_delta": (R_q @ R_r.T).tolist(), "t_query": tg["t"], "bbox": tg["bbox"],
+                  "object": tg["object"]}  # fmt: skip
+            if "occlusion" in tg:
+                gt["occlusion"] = tg["occlusion"]
+            gts.append(gt)
     return pairs, gts
 
 

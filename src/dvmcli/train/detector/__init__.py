@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvmcli.detect.lite import LiteDetector, ProposalHead, detector_parts
+from dvmcli.detect.lite import LiteConfig, LiteDetector, ProposalHead, detector_parts
 from dvmcli.train.detector.appearance import appearance_pairs, train_appearance
 from dvmcli.train.detector.common import _scenes, fit_logistic
 from dvmcli.train.detector.fusion import collect_fusion_data, fit_fusion
@@ -57,7 +57,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                         app_steps: int = 1500, app_pairs: int = 4000, target_steps: int = 3000,
                         target_pairs_n: int = 8000, rank_hidden: int = 16, refine_steps: int = 0,
                         refine_pairs: int = 8000, verify_steps: int = 0, verify_pairs: int = 30000,
-                        progress=None) -> dict:  # fmt: skip
+                        working_size: int = 320, progress=None) -> dict:  # fmt: skip
     """The lite detector's four parts on `dvm synth --scenes` folders, into one safetensors file.
 
     1. The proposal head: ``steps`` steps (0: the head of ``init``).
@@ -74,7 +74,10 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
        that follow the rank pairs (0: the one of ``init``, if any); the fusion then weighs its
        cosine too.
 
-    ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write.
+    ``working_size``: the scenes' longer side for the heads, px (non-square scenes padded to
+    square); the detectors built here to collect ranking and fusion data run at it too.
+    ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write; one made at
+    another working size is refused.
     ``progress(stage, done, total)`` with stage in "cache", "head", "appearance pairs",
     "appearance", "target pairs", "target", "rank", "refine pairs", "refine", "verify pairs",
     "verify", "fusion".
@@ -93,6 +96,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     if init is None and (steps == 0 or app_steps == 0):
         raise ValueError("steps=0 or app_steps=0 keeps a part of an existing detector: give init")
     t0 = time.perf_counter()
+    cfg = LiteConfig(working_size=working_size)
     head, app, tgt, refiner, verifier = ProposalHead(), None, None, None, None
     if init is not None:
         init_state = load_state_dict(resolve_weights(init).path)
@@ -112,8 +116,12 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     if steps > 0 or app_steps > 0 or target_steps > 0:
         if cache is not None and Path(cache).is_file():
             data = torch.load(cache, weights_only=False)
+            if data["size"] != working_size:
+                raise ValueError(
+                    f"{cache}: inputs cached at {data['size']} px, not --working-size {working_size}"
+                )
         else:
-            data = cache_scene_inputs(folders, cache, seed=seed, progress=tick("cache"))
+            data = cache_scene_inputs(folders, cache, size=working_size, seed=seed, progress=tick("cache"))
         if steps > 0:
             head, log = train_head(data, steps, batch, lr, seed, init=head, time_budget_s=time_budget_s,
                                    progress=tick("head"))  # fmt: skip
@@ -125,16 +133,21 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
             per = max(1, app_pairs // len(folders))
             for f, offset in zip(folders, offsets, strict=True):
                 items += appearance_pairs(
-                    Path(f), data["inputs"], offset, limit=per, progress=tick("appearance pairs")
+                    Path(f),
+                    data["inputs"],
+                    offset,
+                    size=working_size,
+                    limit=per,
+                    progress=tick("appearance pairs"),
                 )
             app, app_log = train_appearance(items, app_steps, seed=seed, progress=tick("appearance"),
                                             time_budget_s=time_budget_s)  # fmt: skip
         if target_steps > 0:
-            frozen = LiteDetector(head=head, appearance=app)  # the heads given: no weights are read
+            frozen = LiteDetector(cfg, head=head, appearance=app)  # the heads given: no weights are read
             items = []
             per = max(1, target_pairs_n // len(folders))
             for f, offset in zip(folders, offsets, strict=True):
-                items += target_pairs(frozen, Path(f), data["inputs"], offset, limit=per,
+                items += target_pairs(frozen, Path(f), data["inputs"], offset, size=working_size, limit=per,
                                       progress=tick("target pairs"))  # fmt: skip
             if not items:
                 raise ValueError("no scene pair shows its target: nothing to train the target head on")
@@ -142,7 +155,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                                              seed, progress=tick("target"),
                                              time_budget_s=time_budget_s)  # fmt: skip
         del data
-    det = LiteDetector(head=head, appearance=app, target=tgt)
+    det = LiteDetector(cfg, head=head, appearance=app, target=tgt)
     Xs, ys, gs, ious = [], [], [], []
     per = max(1, rank_pairs // len(folders))
     for k, f in enumerate(folders):
@@ -160,7 +173,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
             raise ValueError(
                 "the refinement head reads the appearance and target heads: train them or --init them"
             )
-        det = LiteDetector(head=head, appearance=app, target=tgt, ranker=rankers)
+        det = LiteDetector(cfg, head=head, appearance=app, target=tgt, ranker=rankers)
         parts, offset = [], 0
         for f in folders:
             try:
@@ -196,7 +209,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                                            time_budget_s=time_budget_s, init=verifier)  # fmt: skip
         del items, parts
     if refiner is not None:
-        det = LiteDetector(head=head, appearance=app, target=tgt, ranker=rankers, refiner=refiner,
+        det = LiteDetector(cfg, head=head, appearance=app, target=tgt, ranker=rankers, refiner=refiner,
                            verifier=verifier)  # fmt: skip
         Xf, yf = [], []
         for f in folders:
@@ -213,6 +226,7 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
             state.update(with_prefix(part, prefix))
     summary = {
         "model": "lite-detector", "folders": [str(f) for f in folders], "init": init,
+        "working_size": working_size,
         "head_steps": log.get("steps", 0), "head_best_step": log.get("best_step"),
         "head_val": (log.get("val") or [None])[-1], "appearance_steps": app_log.get("steps", 0),
         "appearance_val_top1": (app_log.get("val") or [{}])[-1].get("top1"),

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from dvmcli.detect.maps import STRIDE, head_inputs
-from dvmcli.train.detector.common import _one_cycle, _rgb, _scene_pairs
+from dvmcli.train.detector.common import _letterbox, _one_cycle, _rgb, _scene_pairs
 
 
 def _cells(mask: np.ndarray, g: int) -> np.ndarray:
@@ -46,8 +46,7 @@ def appearance_pairs(folder: Path, inputs: torch.Tensor, cache_offset: int, size
         sid, k = r["id"].rsplit("-t", 1)
         if sid not in scenes:
             lab = np.asarray(Image.open(folder / r["query"].replace(".png", "_labels.png")))
-            sx = size / lab.shape[1]
-            lab = cv2.resize(lab, (size, size), interpolation=cv2.INTER_NEAREST)
+            lab, sx = _letterbox(lab, size, nearest=True)  # as cache_scene_inputs made the full view
             vals = [int(v) for v in np.unique(lab) if v > 0]
             x = inputs[cache_offset + 2 * int(sid.rsplit("-", 1)[1])].flatten(1).T  # (g*g, C)
             objs = []

@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -84,6 +85,24 @@ def _held_out(rng: np.random.Generator, groups: np.ndarray, share: float) -> tup
     held = rng.choice(ids, max(1, int(len(ids) * share)), replace=False)
     is_val = np.isin(groups, held)
     return np.nonzero(is_val)[0], np.nonzero(~is_val)[0]
+
+
+PAD_GREY = 114  # what letterboxed images are padded with (YOLO's grey)
+
+
+def _letterbox(img: np.ndarray, size: int, nearest: bool = False) -> tuple[np.ndarray, float]:
+    """``img`` ``(H, W[, C])`` resized so its longer side is ``size`` (its aspect kept) and padded at
+    the bottom and right to ``(size, size)``: grey for images, 0 for label images (``nearest``).
+    Returns it and the scale. A square image is only resized, as before non-square scenes existed."""
+    h, w = img.shape[:2]
+    s = size / max(h, w)
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+    if (nw, nh) == (size, size):
+        return small, s
+    out = np.full((size, size, *img.shape[2:]), 0 if nearest else PAD_GREY, img.dtype)
+    out[:nh, :nw] = small
+    return out, s
 
 
 def _rgb(path: Path) -> np.ndarray:

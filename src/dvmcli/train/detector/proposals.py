@@ -17,7 +17,7 @@ from dvmcli.detect.lite import (
     ProposalHead,
 )
 from dvmcli.detect.maps import STRIDE, head_inputs
-from dvmcli.train.detector.common import _fit_head, _one_cycle, _rgb, _scenes
+from dvmcli.train.detector.common import _fit_head, _letterbox, _one_cycle, _rgb, _scenes
 
 
 def centernet_targets(labels: np.ndarray, hc: int, wc: int) -> dict[str, np.ndarray]:
@@ -89,8 +89,9 @@ def cache_scene_inputs(folders: list[Path], out: Path | None = None, size: int =
         lab = np.asarray(Image.open(folder / sc["masks"]))
         for view in (0, 1):
             im, lb = (img, lab) if view == 0 else _zoom(rng, img, lab, sc["targets"])
-            work = cv2.resize(im, (size, size), interpolation=cv2.INTER_LINEAR)
-            lb = cv2.resize(lb, (size, size), interpolation=cv2.INTER_NEAREST)
+            # The zoomed view is square; a non-square scene keeps its aspect, padded to square.
+            work, _ = _letterbox(im, size)
+            lb, _ = _letterbox(lb, size, nearest=True)
             x = torch.from_numpy(work).permute(2, 0, 1)[None].float() / 255
             inp = head_inputs(ext, x)[0]
             inputs.append(inp.half())

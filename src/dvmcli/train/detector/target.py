@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from PIL import Image
@@ -14,7 +13,7 @@ from dvmcli.detect.lite import (
     TargetHead,
 )
 from dvmcli.detect.maps import STRIDE, best_descriptor_map, colour_backprojection, target_inputs
-from dvmcli.train.detector.common import _fit_head, _one_cycle, _rgb, _scene_pairs
+from dvmcli.train.detector.common import _fit_head, _letterbox, _one_cycle, _rgb, _scene_pairs
 from dvmcli.train.detector.proposals import centernet_targets, head_loss
 
 
@@ -39,8 +38,8 @@ def target_pairs(det: LiteDetector, folder: Path, inputs: torch.Tensor, cache_of
         if sid != cur_sid:  # the last scene read is kept: a scene's pairs follow one another
             img = _rgb(folder / r["query"])
             lab = np.asarray(Image.open(folder / r["query"].replace(".png", "_labels.png")))
-            work = cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
-            lab = cv2.resize(lab, (size, size), interpolation=cv2.INTER_NEAREST)
+            work, _ = _letterbox(img, size)  # as cache_scene_inputs made the full view
+            lab, _ = _letterbox(lab, size, nearest=True)
             cur_sid = sid
         t = centernet_targets((lab == int(k) + 1).astype(np.uint8), g, g)
         if len(t["centres"]) != 1:
