@@ -23,6 +23,7 @@ from dvmcli.detect.lite import (
     TargetHead,
     decode,
     nms,
+    trained_working_size,
     working_shape,
 )
 from dvmcli.detect.maps import (
@@ -469,3 +470,21 @@ def test_detect_ref_flag_searches_the_reference(scenes):
     assert any("found the object in the reference" in w for w in d["warnings"])
     d = json.loads(CliRunner().invoke(cli, base).stdout)
     assert d["ref_bbox"]["source"] == "full-image"
+
+
+def test_detector_runs_at_the_working_size_its_weights_were_trained_at(scenes, tmp_path):
+    out = tmp_path / "w256.safetensors"
+    cache = tmp_path / "cache.pt"
+    args = ["--steps", "3", "--batch", "4", "--rank-pairs", "4", "--app-steps", "3", "--app-pairs", "4",
+            "--target-steps", "0", "--working-size", "256", "--cache", str(cache)]  # fmt: skip
+    r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(out), *args])
+    assert r.exit_code == 0, r.output
+    assert trained_working_size(out) == 256 and trained_working_size(tmp_path / "missing") is None
+    assert LiteDetector(weights=str(out)).working_size == 256
+    assert LiteDetector(weights=str(out), working_size=384).working_size == 384  # the config wins
+    assert get_detector("lite").working_size == 320  # the bundled file does not say: 320
+    assert torch.load(cache, weights_only=False)["inputs"].shape[-1] == 256 // 8
+    # A cache made at another size is refused, not silently mixed.
+    r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(tmp_path / "x.safetensors"),
+                                 *args[:-4], "--working-size", "320", "--cache", str(cache)])  # fmt: skip
+    assert r.exit_code == 2 and "cached at 256 px" in r.output

@@ -59,9 +59,11 @@ __all__ = [
     "TargetHead",
     "decode",
     "detector_parts",
+    "trained_working_size",
 ]
 
 DEFAULT_WEIGHTS = "detector-lite"
+DEFAULT_WORKING_SIZE = 320  # px, for weights that do not say what they were trained at
 REF_SIZES = (64, 128, 192)  # reference crop sides, px: the object spans about 56, 111, 167 working px
 # The ranking's inputs, in order; each ranking uses a subset (the paper's ablation).
 RANK_FEATURES = ("objectness", "colour", "similarity", "histogram", "chamfer", "mutual", "appearance", "fill",
@@ -79,7 +81,9 @@ class LiteConfig:
     """How the lite detector runs."""
 
     weights: str = DEFAULT_WEIGHTS  # head + ranking weights: a path or a bundled name
-    working_size: int = 320  # the query's longer side for proposals, px (sides rounded to multiples of 32)
+    # The query's longer side for proposals, px (sides rounded to multiples of 32). None: the size
+    # the weights were trained at (`dvm train-detector --working-size`, in their metadata), else 320.
+    working_size: int | None = None
     max_proposals: int = 24  # heatmap peaks kept before ranking
     min_peak: float = 0.02  # heatmap peaks below this are no proposal
     nms_iou: float = 0.6  # proposals overlapping a better one more than this are dropped
@@ -114,7 +118,7 @@ class LiteConfig:
     def __post_init__(self) -> None:
         if self.ranking not in RANKINGS:
             raise ValueError(f"unknown ranking {self.ranking!r}; valid: {', '.join(sorted(RANKINGS))}")
-        if self.working_size < 64:
+        if self.working_size is not None and self.working_size < 64:
             raise ValueError(f"working_size must be at least 64, got {self.working_size}")
         if self.second_stage < 0 or self.second_stage_passes < 1:
             raise ValueError(
@@ -251,6 +255,21 @@ def _colour_map(work: np.ndarray, prompt: ParsedPrompt) -> np.ndarray | None:
     return np.max([colour_likelihood(work, rgb) for _, rgb in prompt.colours], axis=0)
 
 
+def trained_working_size(path) -> int | None:
+    """The working size a lite-detector file was trained at (its metadata's summary), if it says."""
+    import json
+
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        size = json.loads(meta.get("summary", "{}")).get("working_size")
+    except (OSError, ValueError, json.JSONDecodeError):
+        return None
+    return int(size) if isinstance(size, int) and size >= 64 else None
+
+
 def working_shape(w: int, h: int, size: int) -> tuple[int, int]:
     """(W, H) multiples of 32 with the longer side about ``size``."""
     s = size / max(w, h)
@@ -337,6 +356,11 @@ class LiteDetector:
                 first = str(exc).splitlines()[0]
                 raise WeightsError(f"{rw.path}: not lite-detector weights ({first})") from None
             self.weights_name, self.sha256 = rw.name, rw.sha256
+            trained_at = trained_working_size(rw.path)
+        else:
+            trained_at = None
+        # The scale the heads learned objects at: a detector run at another one sees other sizes.
+        self.working_size = int(self.config.working_size or trained_at or DEFAULT_WORKING_SIZE)
         self.head.eval()
         for part in (self.appearance, self.target, self.refiner, self.verifier):
             if part is not None:
@@ -494,7 +518,7 @@ class LiteDetector:
         if self.config.threads:
             torch.set_num_threads(self.config.threads)
         h, w = image.shape[:2]
-        W, H = working_shape(w, h, self.config.working_size)
+        W, H = working_shape(w, h, self.working_size)
         work = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA if W < w else cv2.INTER_LINEAR)
         inp = head_inputs(self.extractor, to_tensor(work))
         out = self.head(inp)[0]

@@ -63,8 +63,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     1. The proposal head: ``steps`` steps (0: the head of ``init``).
     2. The appearance head: ``app_steps`` steps on ``app_pairs`` scene pairs
        (0: the one of ``init``, if any).
-    3. The target head: ``target_steps`` steps on ``target_pairs_n`` scene pairs
-       (0: the one of ``init``, if any); it reads the appearance head.
+    3. The target head: ``target_steps`` steps on ``target_pairs_n`` scene pairs, from the one of
+       ``init`` if it has one (0 steps: that one kept); it reads the appearance head.
     4. The rankers, always refitted, on ``rank_pairs`` scene pairs: listwise networks with
        ``rank_hidden`` hidden units (0: logistic regressions).
     5. The second stage's refinement head: ``refine_steps`` steps on the ``refine_pairs`` scene
@@ -151,8 +151,9 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                                       progress=tick("target pairs"))  # fmt: skip
             if not items:
                 raise ValueError("no scene pair shows its target: nothing to train the target head on")
+            # From init's target head where it has one (fine-tuning), else from scratch.
             tgt, tgt_log = train_target_head(frozen, items, data["inputs"], target_steps, batch, lr,
-                                             seed, progress=tick("target"),
+                                             seed, progress=tick("target"), init=tgt,
                                              time_budget_s=time_budget_s)  # fmt: skip
         del data
     det = LiteDetector(cfg, head=head, appearance=app, target=tgt)
