@@ -46,6 +46,7 @@ from dvmcli.train.detector import (
     train_head,
     train_target_head,
 )
+from dvmcli.weights import resolve_weights
 from tests.conftest import EXAMPLES
 
 
@@ -482,7 +483,8 @@ def test_detector_runs_at_the_working_size_its_weights_were_trained_at(scenes, t
     assert trained_working_size(out) == 256 and trained_working_size(tmp_path / "missing") is None
     assert LiteDetector(weights=str(out)).working_size == 256
     assert LiteDetector(weights=str(out), working_size=384).working_size == 384  # the config wins
-    assert get_detector("lite").working_size == 320  # the bundled file does not say: 320
+    bundled = get_detector("lite")  # the bundled file's own size (320 for a file that does not say)
+    assert bundled.working_size == (trained_working_size(resolve_weights("detector-lite").path) or 320)
     assert torch.load(cache, weights_only=False)["inputs"].shape[-1] == 256 // 8
     # A cache made at another size is refused, not silently mixed.
     r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(tmp_path / "x.safetensors"),

@@ -103,8 +103,10 @@ class LiteConfig:
     # used too unless a proposal's appearance cosine beats the whole query's by this much (None: never).
     whole_image_margin: float | None = 0.1
     # ... and unless the ranking gives that proposal at least this probability: on object-centred
-    # photos an unsure box is more often a part or the background than the object.
-    whole_image_min_score: float = 0.5
+    # photos an unsure box is more often a part or the background than the object. With the
+    # 448-px file, 0.5, 0.6, 0.7 and 0.8 let 4, 1, 0 and 0 of the 60 real fox queries be cut to a
+    # part of the scene (each then lost its answer); 0.8 keeps a margin.
+    whole_image_min_score: float = 0.8
     ranking: str = "both"  # "both", "prompt" (objectness + colour) or "reference" (its features only)
     min_score: float = 0.05  # below this ranking probability: no detection, the whole image is used
     # Below this bbox.score a warning says the object may be misdetected. The score is a probability
