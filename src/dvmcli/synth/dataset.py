@@ -24,7 +24,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -504,7 +504,7 @@ class _Worker:
                 continue  # no room left: one object fewer
             placed[n] = (xy, scale)
             p = tt.rest_on_table(asset.vertices, R_w, scale, xy)
-            world.append((asset.vertices @ R_w.T * scale + p, R_w, p))
+            world.append(asset.vertices @ R_w.T * scale + p)  # in the world, for its shadow
             obs.append({"mesh": asset.obj_path, "R": cam.R_wc @ R_w, "t": cam.R_wc @ p + cam.t_wc,
                         "scale": scale, **{k: v for k, v in look.items() if k != "colour"}})  # fmt: skip
             meta.append({"object": asset.name, "target": is_target,
@@ -517,13 +517,11 @@ class _Worker:
         n_tg = sum(m["target"] for m in meta)
         el, az = math.radians(rng.uniform(35, 80)), rng.uniform(0, 2 * math.pi)
         l_world = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-        light = random_light(rng)
-        light = Light(direction=tuple(float(v) for v in cam.R_wc @ l_world), colour=light.colour,
-                      ambient=light.ambient, diffuse=light.diffuse, specular=light.specular)  # fmt: skip
+        light = replace(random_light(rng), direction=tuple(float(v) for v in cam.R_wc @ l_world))
         rgb, labels = self.r.render(obs, cam.K, W, H, light)
-        bg = tt.table_background(rng, cam, self.photos, half_side)
+        bg = tt.table_background(rng, cam, self.photos, half_side, hits)
         shadow = np.zeros((H, W), np.float32)
-        for verts, _, _ in world:
+        for verts in world:
             sub = verts[:: max(1, len(verts) // 300)]
             shadow = np.maximum(shadow, tt.cast_shadow_mask(cam, sub, l_world))
         shadow = cv2.GaussianBlur(shadow, (0, 0), rng.uniform(1.5, 5))

@@ -161,13 +161,13 @@ def table_texture(rng: np.random.Generator, photos: list[Path], size: int = 1024
 
 
 def table_background(rng: np.random.Generator, cam: TableCamera, photos: list[Path], half_side: float,
-                     wall: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+                     hits: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """The empty scene, ``(H, W, 3)`` float: a table of ``2 half_side`` world units under the objects
     (its texture mapped through the plane's exact perspective), and past its edge or above the
-    horizon a blurred photo (or ``wall``)."""
+    horizon a blurred photo. ``hits``: ``cam.table_hits()``, if the caller has it."""
     tex, _ = table_texture(rng, photos)
     T = tex.shape[0]
-    hits = cam.table_hits()
+    hits = cam.table_hits() if hits is None else hits
     on_table = (
         np.isfinite(hits[..., 0]) & (np.abs(hits[..., 0]) < half_side) & (np.abs(hits[..., 1]) < half_side)
     )
@@ -176,13 +176,9 @@ def table_background(rng: np.random.Generator, cam: TableCamera, photos: list[Pa
     mx = np.nan_to_num((hits[..., 0] / half_side + 1) / 2 * reps * T).astype(np.float32)
     my = np.nan_to_num((hits[..., 1] / half_side + 1) / 2 * reps * T).astype(np.float32)
     table = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-    if wall is None:
-        if photos:
-            wall, _ = table_texture(rng, photos, 512)
-        else:
-            wall = _paper(rng, 512).astype(np.float32)
-        wall = cv2.resize(wall, (cam.width, cam.height))
-        wall = cv2.GaussianBlur(wall, (0, 0), rng.uniform(2, 8)) * rng.uniform(0.5, 1.0)
+    wall = table_texture(rng, photos, 512)[0] if photos else _paper(rng, 512).astype(np.float32)
+    wall = cv2.resize(wall, (cam.width, cam.height))
+    wall = cv2.GaussianBlur(wall, (0, 0), rng.uniform(2, 8)) * rng.uniform(0.5, 1.0)
     # Light falls off across the table: a gentle gradient, brighter near one side.
     g = np.linspace(rng.uniform(0.75, 1.0), rng.uniform(0.9, 1.1), cam.height, dtype=np.float32)[
         :, None, None
