@@ -426,24 +426,11 @@ class _Worker:
             "targets": targets,
         }
 
-    def tabletop_scene(self, task: int) -> dict:
-        """A photo-like tabletop (:mod:`dvmcli.synth.tabletop`): 5-15 objects resting on a textured
-        table, 2-4 of them targets; the others are split objects, procedural shapes, or copies of a
-        target's colour or shape on another object; cast shadows; the camera model on top. Each
-        target records its occlusion (1 - visible / unoccluded pixels inside the image)."""
-        from dvmcli.synth import tabletop as tt
-
-        cfg = self.cfg
-        W, H = TABLETOP_SIZE
-        rng = np.random.default_rng([cfg.seed, 6, task])
-        cam = tt.table_camera(rng, W, H, object_px=rng.uniform(30, 100))
-        hits = cam.table_hits()
-        half_side = float(np.nanmax(np.abs(hits[..., :2]))) if np.isfinite(hits).any() else 10.0
-        half_side = min(half_side, 2 * np.linalg.norm(cam.centre)) * rng.uniform(0.5, 1.2)
-        n_total = int(rng.integers(5, 16))
-        n_targets = min(int(rng.integers(2, 5)), len(self.objects))
+    def _tabletop_specs(self, rng: np.random.Generator, n_total: int, n_targets: int) -> list[tuple]:
+        """What stands on a table: ``(asset, look, is_target, index of the target it stands in front
+        of or None)``, the targets first, then occluders for some of them, then distractors."""
         picks = [int(i) for i in rng.choice(len(self.objects), size=n_targets, replace=False)]
-        specs = []  # (asset, look, is_target, index of the target it stands in front of or None)
+        specs = []
         for i in picks:
             specs.append((self.objects[i], self.look(i), True, None))
         for k in range(n_targets):
@@ -465,42 +452,33 @@ class _Worker:
             else:
                 d = self.distractors[rng.integers(len(self.distractors))]
                 specs.append((d, self.appearance(rng, d), False, None))
+        return specs
+
+    def tabletop_scene(self, task: int) -> dict:
+        """A photo-like tabletop (:mod:`dvmcli.synth.tabletop`): 5-15 objects resting on a textured
+        table, 2-4 of them targets; the others are split objects, procedural shapes, or copies of a
+        target's colour or shape on another object; cast shadows; the camera model on top. Each
+        target records its occlusion (1 - visible / unoccluded pixels inside the image)."""
+        from dvmcli.synth import tabletop as tt
+
+        cfg = self.cfg
+        W, H = TABLETOP_SIZE
+        rng = np.random.default_rng([cfg.seed, 6, task])
+        cam = tt.table_camera(rng, W, H, object_px=rng.uniform(30, 100))
+        hits = cam.table_hits()
+        half_side = float(np.nanmax(np.abs(hits[..., :2]))) if np.isfinite(hits).any() else 10.0
+        half_side = min(half_side, 2 * np.linalg.norm(cam.centre)) * rng.uniform(0.5, 1.2)
+        n_total = int(rng.integers(5, 16))
+        n_targets = min(int(rng.integers(2, 5)), len(self.objects))
+        specs = self._tabletop_specs(rng, n_total, n_targets)
         obs, meta, placed, world = [], [], {}, []
         for n, (asset, look, is_target, front_of) in enumerate(specs):
             scale = float(rng.choice(TABLETOP_SCALES))
             R_w = random_rotation(rng)
             if front_of is not None and front_of not in placed:
                 continue
-            for _ in range(60):
-                if front_of is not None:
-                    q, s = placed[front_of]
-                    towards = (cam.centre[:2] - q) / max(np.linalg.norm(cam.centre[:2] - q), 1e-9)
-                    side = np.array([-towards[1], towards[0]])
-                    xy = q + (scale + s) * (rng.uniform(0.35, 0.9) * towards + rng.uniform(-0.5, 0.5) * side)
-                elif placed and rng.uniform() < 0.55:
-                    # Beside an object already there, on the camera's side of it more often than not:
-                    # clutter, contact and occlusion.
-                    q, s = list(placed.values())[int(rng.integers(len(placed)))]
-                    towards = cam.centre[:2] - q
-                    a = math.atan2(towards[1], towards[0]) + math.radians(rng.uniform(-100, 100))
-                    xy = q + rng.uniform(0.55, 1.1) * (scale + s) * np.array([math.cos(a), math.sin(a)])
-                else:
-                    uv = rng.uniform([0.05 * W, 0.2 * H], [0.95 * W, 0.95 * H])
-                    xy = hits[min(int(uv[1]), H - 1), min(int(uv[0]), W - 1), :2]
-                if not np.all(np.isfinite(xy)) or np.abs(xy).max() > 0.9 * half_side:
-                    continue
-                uv = cam.project(np.array([[xy[0], xy[1], 0.0]]))[0]
-                if not (0 <= uv[0] < W and 0 <= uv[1] < H):
-                    continue
-                # Close enough to touch and hide each other, not so close that most of one is inside
-                # another (an occluder may stand closer to its target).
-                if all(
-                    np.linalg.norm(xy - q) > 0.5 * (scale + s)
-                    for m, (q, s) in placed.items()
-                    if m != front_of
-                ):
-                    break
-            else:
+            xy = _table_spot(rng, cam, hits, half_side, placed, scale, front_of)
+            if xy is None:
                 continue  # no room left: one object fewer
             placed[n] = (xy, scale)
             p = tt.rest_on_table(asset.vertices, R_w, scale, xy)
@@ -551,6 +529,47 @@ class _Worker:
         return {"id": f"scene-{task:04d}", "image": f"scenes/{task:04d}.png",
                 "masks": f"scenes/{task:04d}_labels.png", "K": cam.K.tolist(), "targets": targets,
                 "style": "tabletop", "objects": len(obs)}  # fmt: skip
+
+
+def _table_spot(
+    rng: np.random.Generator,
+    cam,
+    hits: np.ndarray,
+    half_side: float,
+    placed: dict,
+    scale: float,
+    front_of: int | None,
+):
+    """Where on the table (world ``(x, y)``) an object of ``scale`` goes, given the objects already
+    ``placed`` (spec index -> (xy, scale)): in front of target ``front_of`` if given, else often
+    beside another object, else anywhere in view; None after 60 tries."""
+    W, H = cam.width, cam.height
+    for _ in range(60):
+        if front_of is not None:
+            q, s = placed[front_of]
+            towards = (cam.centre[:2] - q) / max(np.linalg.norm(cam.centre[:2] - q), 1e-9)
+            side = np.array([-towards[1], towards[0]])
+            xy = q + (scale + s) * (rng.uniform(0.35, 0.9) * towards + rng.uniform(-0.5, 0.5) * side)
+        elif placed and rng.uniform() < 0.55:
+            # Beside an object already there, on the camera's side of it more often than not:
+            # clutter, contact and occlusion.
+            q, s = list(placed.values())[int(rng.integers(len(placed)))]
+            towards = cam.centre[:2] - q
+            a = math.atan2(towards[1], towards[0]) + math.radians(rng.uniform(-100, 100))
+            xy = q + rng.uniform(0.55, 1.1) * (scale + s) * np.array([math.cos(a), math.sin(a)])
+        else:
+            uv = rng.uniform([0.05 * W, 0.2 * H], [0.95 * W, 0.95 * H])
+            xy = hits[min(int(uv[1]), H - 1), min(int(uv[0]), W - 1), :2]
+        if not np.all(np.isfinite(xy)) or np.abs(xy).max() > 0.9 * half_side:
+            continue
+        uv = cam.project(np.array([[xy[0], xy[1], 0.0]]))[0]
+        if not (0 <= uv[0] < W and 0 <= uv[1] < H):
+            continue
+        # Close enough to touch and hide each other, not so close that most of one is inside
+        # another (an occluder may stand closer to its target).
+        if all(np.linalg.norm(xy - q) > 0.5 * (scale + s) for m, (q, s) in placed.items() if m != front_of):
+            return xy
+    return None
 
 
 _W: _Worker | None = None
