@@ -16,8 +16,8 @@ import torch
 
 from dvmcli.errors import WeightsError
 
-__all__ = ["ResolvedWeights", "bundled_weights", "load_state_dict", "resolve_weights", "state_part",
-           "weights_dirs", "with_prefix"]  # fmt: skip
+__all__ = ["ResolvedWeights", "bundled_weights", "load_state_dict", "resolve_weights", "safetensors_metadata",
+           "state_part", "weights_dirs", "with_prefix"]  # fmt: skip
 
 SUFFIXES = (".safetensors", ".pt", ".pth", ".ckpt", ".bin")
 
@@ -111,6 +111,17 @@ def load_state_dict(path: str | os.PathLike, entry: str | None = None) -> dict[s
     if not isinstance(obj, dict):
         raise WeightsError(f"{p}: expected a state dict, got {type(obj).__name__}")
     return {k: v for k, v in obj.items() if isinstance(v, torch.Tensor)}
+
+
+def safetensors_metadata(path: str | os.PathLike) -> dict[str, str]:
+    """The string metadata of a .safetensors file (``{}`` for another kind of file or none)."""
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        return {}
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata() or {})
 
 
 def state_part(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:

@@ -261,12 +261,10 @@ def trained_working_size(path) -> int | None:
     """The working size a lite-detector file was trained at (its metadata's summary), if it says."""
     import json
 
-    from safetensors import safe_open
+    from dvmcli.weights import safetensors_metadata
 
     try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-        size = json.loads(meta.get("summary", "{}")).get("working_size")
+        size = json.loads(safetensors_metadata(path).get("summary", "{}")).get("working_size")
     except (OSError, ValueError, json.JSONDecodeError):
         return None
     return int(size) if isinstance(size, int) and size >= 64 else None

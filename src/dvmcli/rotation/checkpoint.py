@@ -11,7 +11,7 @@ import torch
 
 from dvmcli.errors import WeightsError
 from dvmcli.rotation.network import CONFIGS, DVMNet, DVMNetConfig, config_from_dict
-from dvmcli.weights import load_state_dict, resolve_weights, state_part
+from dvmcli.weights import load_state_dict, resolve_weights, safetensors_metadata, state_part
 
 __all__ = ["load_model", "load_official_state_dict", "save_model"]
 
@@ -121,21 +121,12 @@ def load_model(path_or_name: str | os.PathLike, config: str | DVMNetConfig | Non
     elif isinstance(config, DVMNetConfig):
         cfg = config
     else:
-        meta = _metadata(rw.path)
+        meta = safetensors_metadata(rw.path)
         cfg = config_from_dict(json.loads(meta[META_KEY])) if META_KEY in meta else _infer_config(sd)
     model = DVMNet(cfg, pretrained_stem=False)  # the checkpoint holds the stem
     load_official_state_dict(model, sd)
     model.weights_name, model.sha256 = rw.name, rw.sha256
     return model.to(device).eval()
-
-
-def _metadata(path: Path) -> dict[str, str]:
-    if path.suffix != ".safetensors":
-        return {}
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        return dict(f.metadata() or {})
 
 
 def save_model(model: DVMNet, path: str | os.PathLike, extra: dict[str, str] | None = None) -> None:
