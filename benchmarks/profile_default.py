@@ -50,11 +50,13 @@ def profile_pair(est: Estimator, spec) -> dict:
         ex, mt = m.stage(i)
         f0, ms[f"{tag}_ref"] = clock(ex, rc)
         f1, ms[f"{tag}_query"] = clock(ex, qc)
+        n_kp = (len(f0), len(f1))
+        f0, f1 = f0.strongest(m.match_keypoints[i]), f1.strongest(m.match_keypoints[i])
         mm, ms[f"{tag}_match"] = clock(mt, f0, f1)
         p0, p1 = f0.keypoints[mm.idx0], f1.keypoints[mm.idx1]
         sol, ms[f"{tag}_solve"] = clock(solve_rotation, p0, p1, Kr, Kq, m.solver, m.threshold_px, m.seed)
         conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(mm))
-        runs.append((MatchStats((len(f0), len(f1)), len(mm), 0 if sol is None else sol.n_inliers,
+        runs.append((MatchStats(n_kp, len(mm), 0 if sol is None else sol.n_inliers,
                                 "none" if sol is None else sol.model), conf))  # fmt: skip
     st, conf0 = runs[0]
     share = min(rc.shape[0], qc.shape[0]) / m.input_size  # the gate reads the crops' share of the full size

@@ -51,6 +51,8 @@ class Recorder:
             t1 = time.perf_counter()
             f1 = ex(query_crop)
             t2 = time.perf_counter()
+            n_kp = [len(f0), len(f1)]  # extracted; the matcher sees the best m.match_keypoints[i]
+            f0, f1 = f0.strongest(m.match_keypoints[i]), f1.strongest(m.match_keypoints[i])
             mm = mt(f0, f1)
             t3 = time.perf_counter()
             sol = None
@@ -60,7 +62,7 @@ class Recorder:
             t4 = time.perf_counter()
             conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(mm))
             self.rows.append({
-                "stage": ex.name, "kp": [len(f0), len(f1)], "matches": len(mm),
+                "stage": ex.name, "kp": n_kp, "matches": len(mm),
                 "inliers": 0 if sol is None else sol.n_inliers,
                 "n_essential": 0 if sol is None else sol.n_essential,
                 "n_rotation": 0 if sol is None else sol.n_rotation,

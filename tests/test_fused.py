@@ -214,6 +214,45 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
         FeatureMatching(features="xfeat,superpoint")
 
 
+@needs_wheels
+def test_the_first_stage_matches_its_best_points_and_the_gate_reads_all_it_extracted():
+    from dvmcli.rotation.matching import FeatureMatching
+
+    be = FeatureMatching(features="xfeat,aliked-n16")
+    assert be.match_keypoints == [768, 1024]  # XFeat's best 768 go to LighterGlue, ALIKED's 1,024
+    assert FeatureMatching(features="xfeat", match_keypoints=300).match_keypoints == [300]
+    assert FeatureMatching(features="xfeat", max_keypoints=500).match_keypoints == [500]  # never above it
+    seen = []
+    first, matcher = be.stage(0)
+
+    def spy(f0, f1):
+        seen.append((len(f0), len(f1)))
+        return matcher(f0, f1)
+
+    be.stages[0] = (first, spy)
+    img = textured(512, seed=3)
+    K = np.array([[600.0, 0, 256], [0, 600.0, 256], [0, 0, 1]])
+    be(img, img.copy(), K, K)
+    assert seen == [(768, 768)] and be.last_stats.keypoints == (1024, 1024)
+
+
+def test_the_strongest_keypoints_keep_their_order_and_descriptors():
+    import torch
+
+    from dvmcli.features.base import Features
+
+    kp = np.arange(12, dtype=np.float64).reshape(6, 2)
+    desc = torch.eye(6)
+    f = Features(
+        kp, desc, np.array([0.1, 0.9, 0.5, 0.9, 0.2, 0.5], np.float32), (64, 48), "x", np.arange(6.0)
+    )
+    g = f.strongest(3)
+    np.testing.assert_array_equal(g.keypoints, kp[[1, 2, 3]])  # of the tied 0.5s, the earlier
+    assert torch.equal(g.descriptors, desc[[1, 2, 3]]) and g.scales.tolist() == [1.0, 2.0, 3.0]
+    assert g.image_size == (64, 48) and f.strongest(6) is f and f.strongest(10) is f
+    assert len(f.strongest(0)) == 0
+
+
 def test_the_gate_needs_a_full_keypoint_budget_and_full_size_crops():
     from dvmcli.rotation.matching import CASCADE_STOP, GATE, MatchStats, second_stage_can_help
 

@@ -34,6 +34,17 @@ class Features:
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
 
+    def strongest(self, k: int) -> Features:
+        """The ``k`` highest-scored keypoints (all where there are no more), in their order here;
+        ties keep the earlier point."""
+        if len(self) <= k:
+            return self
+        idx = np.sort(np.argsort(-self.scores, kind="stable")[: max(int(k), 0)])
+        return Features(
+            self.keypoints[idx], self.descriptors[torch.from_numpy(idx)], self.scores[idx], self.image_size,
+            self.extractor, None if self.scales is None else self.scales[idx],
+        )  # fmt: skip
+
 
 @dataclass(frozen=True)
 class DenseFeatures:

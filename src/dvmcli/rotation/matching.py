@@ -41,7 +41,13 @@ DEFAULT_FEATURES = "xfeat,aliked-n16"  # fast XFeat first; ALIKED where XFeat is
 # SIFT keeps the classical baseline's 384.
 _INPUT_SIZE = {"sift": 384}
 DEFAULT_INPUT_SIZE = 512
-DEFAULT_MAX_KEYPOINTS = 1024  # LighterGlue's cost grows ~quadratically with it; 1024 keeps ~100 ms a pair
+DEFAULT_MAX_KEYPOINTS = 1024  # extracted per crop; the cascade's gate reads how many a crop has
+# Of those, the matcher sees only the best-scored this many per crop (None: all). LighterGlue's
+# cost grows ~quadratically with its points (1,024: 142 ms a pair at 512 px, 768: 83, 512: 49;
+# two threads), and XFeat's 768 best matched as well as all 1,024 on the validation sets
+# (`scripts/keypoint_budget_probe.py`; docs/results.md). ALIKED keeps all of its 1,024: at
+# 512 its second-stage answers lost 1.1 deg on temple.
+_MATCH_KEYPOINTS = {"xfeat": 768}
 # A crop is made at most this many times larger than the object's square in the image (then
 # at least MIN_INPUT_SIZE): upsampling adds no detail, only pixels to run the networks on.
 DEFAULT_MAX_UPSAMPLE: float | None = 4.0
@@ -55,7 +61,10 @@ CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
 
 
 FEATURE_CACHE = 4  # features of this many of the latest crops are kept (per backend)
-CASCADE_STOP = 0.5  # a cascade stops at the first extractor this confident (P(error < 15 deg) >= 0.5)
+# A cascade stops at the first extractor this confident (P(error < 15 deg)). With XFeat's 768
+# points its confidence reads lower than with 1,024 (fewer inliers for the same answer): at 0.5
+# the second stage ran on 31 of the 60 fox pairs instead of 24, at 0.4 on 25.
+CASCADE_STOP = 0.4
 
 
 def cascade_pick(results: Iterable[T], confidence: Callable[[T], float]) -> T:
@@ -158,6 +167,7 @@ class FeatureMatching:
         seed: int = 0,
         gate: CascadeGate = GATE,
         max_upsample: float | None = DEFAULT_MAX_UPSAMPLE,
+        match_keypoints: int | None = None,
         **_: object,
     ) -> None:
         from dvmcli.features import compute_dtype, default_matcher, get_extractor, get_matcher, weight_files
@@ -188,7 +198,13 @@ class FeatureMatching:
         self.solver = solver  # "poselib" or "opencv"
         self.threshold_px = float(threshold_px)  # inlier threshold, crop pixels
         self.seed = int(seed)  # RANSAC seed, so results are reproducible
-        self.max_keypoints = int(max_keypoints)  # per crop, for every extractor of the cascade
+        self.max_keypoints = int(max_keypoints)  # extracted per crop, for every extractor of the cascade
+        # What each stage's matcher sees per crop: the best-scored this many (None: per extractor,
+        # _MATCH_KEYPOINTS, else all).
+        self.match_keypoints = [
+            min(self.max_keypoints, int(match_keypoints or _MATCH_KEYPOINTS.get(n, self.max_keypoints)))
+            for n, _ in self._stage_names
+        ]
         self.gate = gate  # when a later cascade stage runs
         self.max_upsample = max_upsample  # crop side <= this x the object's square (None: input_size)
         files = tuple(dict.fromkeys(f for n, m in self._stage_names for f in weight_files(n, m)))
@@ -228,8 +244,12 @@ class FeatureMatching:
             self._cache.popitem(last=False)
         return f
 
-    def _stage(self, extractor, matcher, ref_crop, query_crop, K_ref, K_query):
+    def _stage(self, i: int, ref_crop, query_crop, K_ref, K_query):
+        extractor, matcher = self.stage(i)
         f0, f1 = self._extract(extractor, ref_crop), self._extract(extractor, query_crop)
+        n_kp = (len(f0), len(f1))  # what was extracted: the gate's evidence of texture
+        k = self.match_keypoints[i]
+        f0, f1 = f0.strongest(k), f1.strongest(k)
         m = matcher(f0, f1)
         sol = None
         p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
@@ -238,7 +258,7 @@ class FeatureMatching:
         if sol is not None and not np.all(np.isfinite(sol.R)):
             sol = None
         conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(m))
-        return sol, conf, MatchStats((len(f0), len(f1)), len(m), 0 if sol is None else sol.n_inliers,
+        return sol, conf, MatchStats(n_kp, len(m), 0 if sol is None else sol.n_inliers,
                                      "none" if sol is None else sol.model), (p0, p1)  # fmt: skip
 
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
@@ -252,7 +272,7 @@ class FeatureMatching:
 
         def runs():
             for i in range(len(self.stages)):
-                run = self._stage(*self.stage(i), ref_crop, query_crop, K_ref, K_query)
+                run = self._stage(i, ref_crop, query_crop, K_ref, K_query)
                 yield run
                 if not second_stage_can_help(run[2], run[1], self.max_keypoints, share, self.gate):
                     return
