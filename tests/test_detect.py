@@ -490,3 +490,14 @@ def test_detector_runs_at_the_working_size_its_weights_were_trained_at(scenes, t
     r = CliRunner().invoke(cli, ["train-detector", str(scenes), "-o", str(tmp_path / "x.safetensors"),
                                  *args[:-4], "--working-size", "320", "--cache", str(cache)])  # fmt: skip
     assert r.exit_code == 2 and "cached at 256 px" in r.output
+
+
+def test_a_query_larger_than_the_working_size_runs_at_its_own_size_up_to_the_cap():
+    det = LiteDetector(working_size=448)  # max_working_size 576 by default
+    assert det.size_for(256, 256) == 448  # a small query is enlarged to the working size, no more
+    assert det.size_for(500, 300) == 500 and det.size_for(640, 480) == 576 and det.size_for(480, 4000) == 576
+    fixed = LiteDetector(working_size=448, max_working_size=None)
+    assert fixed.size_for(640, 480) == 448 and fixed.size_for(100, 80) == 448
+    assert LiteDetector(working_size=640, max_working_size=576).size_for(1000, 800) == 640  # never below it
+    with pytest.raises(ValueError, match="max_working_size must be at least 64"):
+        LiteConfig(max_working_size=32)

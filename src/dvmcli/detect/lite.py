@@ -17,7 +17,8 @@ GroundingDINO and DINOv2:
 
 Frames: boxes are ``(x0, y0, x1, y1)`` pixels of the image given, origin at the
 top-left corner of the top-left pixel. The working image is the query resized
-so its longer side is ``working_size`` (each side a multiple of 32).
+so its longer side is :meth:`LiteDetector.size_for` (each side a multiple of 32):
+the working size, or up to ``max_working_size`` for a larger query.
 """
 
 from __future__ import annotations
@@ -84,6 +85,11 @@ class LiteConfig:
     # The query's longer side for proposals, px (sides rounded to multiples of 32). None: the size
     # the weights were trained at (`dvm train-detector --working-size`, in their metadata), else 320.
     working_size: int | None = None
+    # A query larger than the working size runs at its own longer side up to this (None: always at
+    # the working size). Shrinking the temple composites' 640x480 queries to 448 lost their small
+    # objects (hit 0.250 at 448, 0.367 at 576, 0.350 at 640), while the 256 px studio scenes, already
+    # enlarged to 448, lost hits when enlarged further (0.833 -> 0.817 at 576).
+    max_working_size: int | None = 576
     max_proposals: int = 24  # heatmap peaks kept before ranking
     min_peak: float = 0.02  # heatmap peaks below this are no proposal
     nms_iou: float = 0.6  # proposals overlapping a better one more than this are dropped
@@ -122,6 +128,8 @@ class LiteConfig:
             raise ValueError(f"unknown ranking {self.ranking!r}; valid: {', '.join(sorted(RANKINGS))}")
         if self.working_size is not None and self.working_size < 64:
             raise ValueError(f"working_size must be at least 64, got {self.working_size}")
+        if self.max_working_size is not None and self.max_working_size < 64:
+            raise ValueError(f"max_working_size must be at least 64 or None, got {self.max_working_size}")
         if self.second_stage < 0 or self.second_stage_passes < 1:
             raise ValueError(
                 f"second_stage must be >= 0 and second_stage_passes >= 1, got {self.second_stage}, "
@@ -507,6 +515,14 @@ class LiteDetector:
         return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
 
     # ------------------------------------------------------------------ the call
+    def size_for(self, w: int, h: int) -> int:
+        """The working image's longer side for a ``w`` x ``h`` query, px: the working size, or the
+        query's own longer side where that is larger, up to ``LiteConfig.max_working_size``."""
+        cap = self.config.max_working_size
+        if cap is None or max(w, h) <= self.working_size:
+            return self.working_size
+        return max(self.working_size, min(max(w, h), cap))
+
     @torch.inference_mode()
     def proposals(self, image: np.ndarray, prompt: str | None = None, reference: np.ndarray | None = None,
                   reference_box=None) -> tuple[np.ndarray, np.ndarray, ParsedPrompt]:  # fmt: skip
@@ -518,7 +534,7 @@ class LiteDetector:
         if self.config.threads:
             torch.set_num_threads(self.config.threads)
         h, w = image.shape[:2]
-        W, H = working_shape(w, h, self.working_size)
+        W, H = working_shape(w, h, self.size_for(w, h))
         work = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA if W < w else cv2.INTER_LINEAR)
         inp = head_inputs(self.extractor, to_tensor(work))
         out = self.head(inp)[0]

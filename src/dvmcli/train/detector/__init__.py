@@ -96,7 +96,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
     if init is None and (steps == 0 or app_steps == 0):
         raise ValueError("steps=0 or app_steps=0 keeps a part of an existing detector: give init")
     t0 = time.perf_counter()
-    cfg = LiteConfig(working_size=working_size)
+    # Every part learns at exactly the working size (the cached views are at it), whatever the scene's size.
+    cfg = LiteConfig(working_size=working_size, max_working_size=None)
     head, app, tgt, refiner, verifier = ProposalHead(), None, None, None, None
     if init is not None:
         init_state = load_state_dict(resolve_weights(init).path)
