@@ -42,11 +42,11 @@ DEFAULT_FEATURES = "xfeat,aliked-n16"  # fast XFeat first; ALIKED where XFeat is
 _INPUT_SIZE = {"sift": 384}
 DEFAULT_INPUT_SIZE = 512
 DEFAULT_MAX_KEYPOINTS = 1024  # extracted per crop; the cascade's gate reads how many a crop has
-# Of those, the matcher sees only the best-scored this many per crop (None: all). LighterGlue's
-# cost grows ~quadratically with its points (1,024: 142 ms a pair at 512 px, 768: 83, 512: 49;
-# two threads), and XFeat's 768 best matched as well as all 1,024 on the validation sets
-# (`scripts/keypoint_budget_probe.py`; docs/results.md). ALIKED keeps all of its 1,024: at
-# 512 its second-stage answers lost 1.1 deg on temple.
+# Of those, each extractor's matcher sees only its best-scored this many per crop (extractors
+# not listed: all). LighterGlue's cost grows ~quadratically with its points (median on the temple
+# pairs at 512 px, one thread: 1,024 points 234 ms, 768 152, 512 86), and XFeat's 768 best matched
+# as well as all 1,024 on the validation sets (`scripts/keypoint_budget_probe.py`; docs/results.md).
+# ALIKED keeps all of its 1,024: with its 512 best its second-stage answers lost 1.1 deg on temple.
 _MATCH_KEYPOINTS = {"xfeat": 768}
 # A crop is made at most this many times larger than the object's square in the image (then
 # at least MIN_INPUT_SIZE): upsampling adds no detail, only pixels to run the networks on.
