@@ -57,7 +57,7 @@ def probe(args: argparse.Namespace) -> None:
     from dvmcli.geometry import geodesic_angle_deg
     from dvmcli.io.images import load_image
     from dvmcli.io.pairs import read_pairs
-    from dvmcli.rotation.matching import matching_confidence
+    from dvmcli.rotation.matching import MatchStats, matching_confidence, second_stage_can_help
     from dvmcli.rotation.two_view import solve_rotation
 
     torch.set_num_threads(args.threads)
@@ -104,12 +104,14 @@ def probe(args: argparse.Namespace) -> None:
             for side in SIDES:
                 first.update(variants(0, crops, side, FIRST_BUDGETS[side], R_gt))
             share = min(rc.shape[0], qc.shape[0]) / m.input_size
-            filled = (
-                min(first[f"{SIDES[0]}_{m.max_keypoints}"]["kp"])
-                >= m.gate.min_keypoint_share * m.max_keypoints
+            # The gate's texture and size rules on the full extraction (confidence 0: the stop is
+            # replayed later, up to 0.5).
+            kp = tuple(first[f"{SIDES[0]}_{m.max_keypoints}"]["kp"])
+            gate_open = second_stage_can_help(
+                MatchStats(kp, 0, 0, "none"), 0.0, m.max_keypoints, share, m.gate
             )
             second = {}
-            if share >= m.gate.min_crop_share and filled and min(v["conf"] for v in first.values()) < 0.5:
+            if gate_open and min(v["conf"] for v in first.values()) < 0.5:
                 for side in SIDES:
                     second.update(variants(1, crops, side, SECOND_BUDGETS, R_gt))
             row = {"id": spec.id, "identity_error_deg": float(geodesic_angle_deg(eye, R_gt)),
