@@ -32,6 +32,8 @@ from dvmcli.detect.maps import (
     best_descriptor_map,
     colour_backprojection,
     colour_histogram,
+    colour_index,
+    region_histogram,
     target_inputs,
 )
 from dvmcli.detect.prompt import colour_likelihood, colour_table, parse_prompt
@@ -165,6 +167,20 @@ def test_colour_backprojection_marks_the_references_colours():
     # Red is all of the reference and half of the image: ratio 1 / (1 + 0.5); blue is not in the reference.
     np.testing.assert_allclose(bp[:, :2], 2 / 3, atol=1e-4)
     np.testing.assert_allclose(bp[:, 2:], 0.0, atol=1e-6)
+
+
+def test_region_histogram_of_a_whole_images_index_is_the_crops_histogram(rng):
+    # The detector converts the working image's colours once and reads each box's histogram
+    # from a slice of it: the same numbers as converting the box's crop.
+    img = rng.integers(0, 256, size=(40, 56, 3), dtype=np.uint8)
+    w = rng.random((40, 56))
+    index = colour_index(img)
+    assert index.shape == (40, 56) and index.min() >= 0 and index.max() < 8 * 3 * 3
+    for y0, y1, x0, x1 in ((0, 40, 0, 56), (5, 17, 9, 30), (39, 40, 55, 56)):
+        want = colour_histogram(img[y0:y1, x0:x1], w[y0:y1, x0:x1])
+        np.testing.assert_array_equal(region_histogram(index[y0:y1, x0:x1], w[y0:y1, x0:x1]), want)
+        assert want.sum() == pytest.approx(1.0)
+    np.testing.assert_array_equal(colour_backprojection(img, want, index), colour_backprojection(img, want))
 
 
 def test_target_inputs_carry_the_references_cosine(rng):

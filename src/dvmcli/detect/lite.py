@@ -40,7 +40,9 @@ from dvmcli.detect.maps import (
     best_descriptor_map,
     colour_backprojection,
     colour_histogram,
+    colour_index,
     head_inputs,
+    region_histogram,
     target_inputs,
     to_tensor,
 )
@@ -426,13 +428,15 @@ class LiteDetector:
     def rank_features(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor, boxes: np.ndarray,
                       objectness: np.ndarray, like: np.ndarray | None, ref: _Reference | None,
                       tgt: torch.Tensor | None = None,
-                      app: torch.Tensor | None = None) -> np.ndarray:  # fmt: skip
+                      app: torch.Tensor | None = None,
+                      index: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
         """``(N, len(RANK_FEATURES))`` ranking inputs of boxes in working px.
 
         ``like``: the prompt's colour likelihood over ``work`` (:func:`_colour_map`), or None.
         ``tgt``: the target head's output ``(6, h, w)`` (:meth:`target_map`), or None.
         ``app``: the appearance head's cell embeddings ``(D, h, w)`` of ``inp`` (the appearance
-        feature stays 0 without them).
+        feature stays 0 without them). ``index``: ``work``'s :func:`~dvmcli.detect.maps.colour_index`
+        if the caller has it.
         """
         Hc, Wc = inp.shape[-2:]
         fg = torch.sigmoid(out[5])
@@ -481,7 +485,9 @@ class LiteDetector:
             side = max(b[2] - b[0], b[3] - b[1])
             rs = min(ref.scales, key=lambda s: abs(np.log(max(side, 1.0) / s.object_px)))
             feats[n, 2] = float(mean @ rs.mean)
-            feats[n, 3] = float(np.sqrt(colour_histogram(work[y0:y1, x0:x1], wpx) * rs.hist).sum())
+            if index is None:
+                index = colour_index(work)
+            feats[n, 3] = float(np.sqrt(region_histogram(index[y0:y1, x0:x1], wpx) * rs.hist).sum())
             if app is not None and rs.embedding is not None:
                 fr = fg[r0:r1, c0:c1]
                 pooled = pool_embedding(app[:, r0:r1, c0:c1], fr * (fr > 0.5) + 1e-4)
@@ -542,7 +548,8 @@ class LiteDetector:
         ref = self.reference_features(reference, reference_box) if reference is not None else None
         # The query's cell embeddings, read by the target head and the appearance feature alike.
         app = self.appearance(inp)[0] if self.appearance is not None and ref is not None else None
-        tgt = self.target_map(work, inp, out, ref, app) if app is not None else None
+        index = colour_index(work) if ref is not None else None  # one colour conversion for every box
+        tgt = self.target_map(work, inp, out, ref, app, index) if app is not None else None
         if tgt is not None and self.config.target_proposals:
             tb, _ = decode(tgt, self.config.target_proposals, self.config.min_peak)
             # Their objectness is the proposal head's heat at their centre cell: the rankers weigh
@@ -573,20 +580,21 @@ class LiteDetector:
             whole = np.array([[0.0, 0.0, float(W), float(H)]])
             top = np.array([float(obj.max()) if len(obj) else 0.0])
             rows = self.rank_features(work, inp, out, np.concatenate([boxes.reshape(-1, 4), whole]),
-                                      np.concatenate([obj, top]), like, ref, tgt, app)  # fmt: skip
+                                      np.concatenate([obj, top]), like, ref, tgt, app, index)  # fmt: skip
             feats, self.whole_image_features = rows[:-1], rows[-1]
         scale = np.array([w / W, h / H, w / W, h / H])
         return boxes * scale, feats, parsed
 
     def target_map(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor, ref: _Reference,
-                   app: torch.Tensor) -> torch.Tensor | None:  # fmt: skip
+                   app: torch.Tensor, index: np.ndarray | None = None) -> torch.Tensor | None:  # fmt: skip
         """The target head's output ``(6, h, w)`` on a working image, or None without a target head
-        (or the reference's pooled embedding). ``app``: the query's cell embeddings ``(D, h, w)``."""
+        (or the reference's pooled embedding). ``app``: the query's cell embeddings ``(D, h, w)``;
+        ``index``: ``work``'s :func:`~dvmcli.detect.maps.colour_index` if the caller has it."""
         emb = ref.embedding
         if self.target is None or emb is None:
             return None
         best = best_descriptor_map(inp[0, :64], ref.cells)
-        colour = torch.from_numpy(colour_backprojection(work, ref.hist))[None]
+        colour = torch.from_numpy(colour_backprojection(work, ref.hist, index))[None]
         x = target_inputs(inp, out[None], app[None], emb[None], best[None], colour[None])
         return self.target(x)[0]
 

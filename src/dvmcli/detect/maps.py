@@ -25,7 +25,9 @@ __all__ = [
     "best_descriptor_map",
     "colour_backprojection",
     "colour_histogram",
+    "colour_index",
     "head_inputs",
+    "region_histogram",
     "target_inputs",
     "to_tensor",
 ]
@@ -63,13 +65,16 @@ def best_descriptor_map(desc: torch.Tensor, ref_cells: torch.Tensor) -> torch.Te
     return (ref_cells.to(desc.dtype) @ desc.flatten(1)).max(0).values.view(1, h, w)
 
 
-def colour_backprojection(image: np.ndarray, ref_hist: np.ndarray) -> np.ndarray:
+def colour_backprojection(
+    image: np.ndarray, ref_hist: np.ndarray, index: np.ndarray | None = None
+) -> np.ndarray:
     """``(H/8, W/8)`` float32 in [0, 1]: how much more common each cell's colours are on the
     reference's object than in this image (Swain and Ballard's ratio histogram).
 
-    ``image`` ``(H, W, 3)`` uint8 RGB, H and W multiples of 8; ``ref_hist`` from :func:`colour_histogram`.
+    ``image`` ``(H, W, 3)`` uint8 RGB, H and W multiples of 8; ``ref_hist`` from :func:`colour_histogram`;
+    ``index``: the image's :func:`colour_index` where the caller has it already.
     """
-    idx = _hist_index(image)
+    idx = (colour_index(image) if index is None else index).reshape(-1)
     here = np.bincount(idx, minlength=len(ref_hist)) / idx.size
     ratio = ref_hist / (ref_hist + here + 1e-6)
     per_px = ratio[idx].reshape(image.shape[:2]).astype(np.float32)
@@ -95,13 +100,19 @@ def to_tensor(image: np.ndarray) -> torch.Tensor:
 
 def colour_histogram(image: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Weighted HSV histogram of ``(H, W, 3)`` uint8 RGB, normalised to sum 1, ``(prod(HIST_BINS),)``."""
-    idx = _hist_index(image)
-    hist = np.bincount(idx, weights=weights.reshape(-1).astype(np.float64), minlength=int(np.prod(HIST_BINS)))
+    return region_histogram(colour_index(image), weights)
+
+
+def region_histogram(index: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """:func:`colour_histogram` of the pixels whose :func:`colour_index` is ``index`` ``(h, w)``
+    (a slice of a whole image's, so the colour conversion runs once for all its boxes)."""
+    hist = np.bincount(index.reshape(-1), weights=weights.reshape(-1).astype(np.float64),
+                       minlength=int(np.prod(HIST_BINS)))  # fmt: skip
     return hist / max(hist.sum(), 1e-9)
 
 
-def _hist_index(image: np.ndarray) -> np.ndarray:
-    """Each pixel's bin of :data:`HIST_BINS`, ``(H * W,)`` int64."""
-    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).reshape(-1, 3).astype(np.int64)
+def colour_index(image: np.ndarray) -> np.ndarray:
+    """Each pixel's bin of :data:`HIST_BINS`, ``(H, W)`` int64, of ``(H, W, 3)`` uint8 RGB."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.int64)
     hb, sb, vb = HIST_BINS
-    return (hsv[:, 0] * hb // 180) * sb * vb + (hsv[:, 1] * sb // 256) * vb + hsv[:, 2] * vb // 256
+    return (hsv[..., 0] * hb // 180) * sb * vb + (hsv[..., 1] * sb // 256) * vb + hsv[..., 2] * vb // 256
