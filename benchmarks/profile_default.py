@@ -4,12 +4,14 @@
 
 For each pair (its boxes; the whole images where it has none) it times, in
 milliseconds: the two crops (cut and resize, at the size the default chooses
-for each object), XFeat on each crop, LighterGlue, the two-view solver, the
-gate, and, where the gate lets it run, ALIKED-N16, LightGlue and the solver
-again; the fused decision last. Every step runs on every pair, so the second
-stage is also timed where the gate would skip it (its share of the pairs is
-given). Prints the median of each step per file, and what the default's
-rotation stage costs (the sum of the steps it would run).
+for each object), XFeat on each crop, the mutual-neighbour check that decides
+whether LighterGlue runs (``MatcherPrecheck``), LighterGlue, the two-view
+solver, the gate, and, where the gate lets it run, ALIKED-N16, its check,
+LightGlue and the solver again; the fused decision last. Every step runs on
+every pair, so a matcher is also timed where its check skips it and the second
+stage where the gate does (their shares of the pairs are given). Prints the
+median of each step per file, and what the default's rotation stage costs (the
+sum of the steps it would run).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 import torch
 
 from dvmcli.api import Estimator
+from dvmcli.features.matchers import MutualNearestNeighbour
 from dvmcli.io.images import load_image
 from dvmcli.io.pairs import read_pairs
 from dvmcli.rotation.matching import MatchStats, matching_confidence, second_stage_can_help
@@ -45,26 +48,37 @@ def profile_pair(est: Estimator, spec) -> dict:
     (rc, rp), ms["crop_ref"] = clock(est.crop, ref, rbox)
     (qc, qp), ms["crop_query"] = clock(est.crop, query, qbox)
     Kr, Kq = rp.crop_K(K_ref), qp.crop_K(K)
-    runs = []
+    runs, skipped = [], []
     for i, tag in enumerate(("xfeat", "aliked")):
         ex, mt = m.stage(i)
         f0, ms[f"{tag}_ref"] = clock(ex, rc)
         f1, ms[f"{tag}_query"] = clock(ex, qc)
         n_kp = (len(f0), len(f1))
         f0, f1 = f0.strongest(m.match_keypoints[i]), f1.strongest(m.match_keypoints[i])
+        check = m.precheck[i]
+        mnn = MutualNearestNeighbour(ratio=1.0, min_similarity=check.min_similarity if check else 0.0)
+        pre, ms[f"{tag}_precheck"] = clock(mnn, f0, f1)
+        skipped.append(check is not None and len(pre) < check.min_matches)
+        # The matcher and solver are timed on every pair; the default skips them where the check says.
         mm, ms[f"{tag}_match"] = clock(mt, f0, f1)
         p0, p1 = f0.keypoints[mm.idx0], f1.keypoints[mm.idx1]
         sol, ms[f"{tag}_solve"] = clock(solve_rotation, p0, p1, Kr, Kq, m.solver, m.threshold_px, m.seed)
-        conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(mm))
+        conf = 0.0 if sol is None or skipped[-1] else matching_confidence(sol.n_inliers, len(mm))
         runs.append((MatchStats(n_kp, len(mm), 0 if sol is None else sol.n_inliers,
                                 "none" if sol is None else sol.model), conf))  # fmt: skip
     st, conf0 = runs[0]
     share = min(rc.shape[0], qc.shape[0]) / m.input_size  # the gate reads the crops' share of the full size
     gate, ms["gate"] = clock(second_stage_can_help, st, conf0, m.max_keypoints, share)
-    first = sum(v for k, v in ms.items() if k.startswith(("crop", "xfeat")))
-    second = sum(v for k, v in ms.items() if k.startswith("aliked"))
+
+    def stage_ms(tag: str, skip: bool) -> float:
+        return sum(
+            v for k, v in ms.items() if k.startswith(tag) and not (skip and k.endswith(("match", "solve")))
+        )
+
+    first = ms["crop_ref"] + ms["crop_query"] + stage_ms("xfeat", skipped[0])
+    second = stage_ms("aliked", skipped[1])
     return {"ms": ms, "gate": bool(gate), "default_ms": first + ms["gate"] + (second if gate else 0.0),
-            "sizes": (rc.shape[0], qc.shape[0])}  # fmt: skip
+            "sizes": (rc.shape[0], qc.shape[0]), "skipped": skipped[0]}  # fmt: skip
 
 
 def main() -> None:
@@ -86,9 +100,11 @@ def main() -> None:
         steps = rows[0]["ms"].keys()
         med = {k: float(np.median([r["ms"][k] for r in rows])) for k in steps}
         gate = np.mean([r["gate"] for r in rows])
+        skip = np.mean([r["skipped"] for r in rows])
         crop = int(np.median([min(r["sizes"]) for r in rows]))
         total = [r["default_ms"] for r in rows]
-        print(f"{path} ({len(rows)} pairs, crops {crop} px median, second stage run on {gate:.0%}): "
+        print(f"{path} ({len(rows)} pairs, crops {crop} px median, LighterGlue skipped on {skip:.0%}, "
+              f"second stage run on {gate:.0%}): "
               f"the default's rotation stage median {np.median(total):.1f} ms, "
               f"mean {np.mean(total):.1f}")  # fmt: skip
         print("  " + ", ".join(f"{k} {v:.1f}" for k, v in med.items()))

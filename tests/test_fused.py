@@ -236,6 +236,39 @@ def test_the_first_stage_matches_its_best_points_and_the_gate_reads_all_it_extra
     assert seen == [(768, 768)] and be.last_stats.keypoints == (1024, 1024)
 
 
+@needs_wheels
+def test_the_learned_matcher_is_skipped_where_plain_mutual_matches_are_too_few():
+    from dvmcli.rotation.matching import FeatureMatching, MatcherPrecheck
+
+    assert [c.min_matches for c in FeatureMatching(features="xfeat,aliked-n16").precheck] == [50, 10]
+    assert FeatureMatching(features="xfeat", matcher="mnn").precheck == [None]  # nothing to skip
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    img = textured(256, seed=6)
+    other = np.random.default_rng(0).integers(0, 256, size=(256, 256, 3), dtype=np.uint8)  # pixel noise
+
+    def spied(be) -> list:
+        calls = []
+        extractor, matcher = be.stage(0)
+        be.stages[0] = (extractor, lambda f0, f1: calls.append(len(f0)) or matcher(f0, f1))
+        return calls
+
+    be = FeatureMatching(features="xfeat")
+    calls = spied(be)
+    assert be(img, img.copy(), K, K).confidence > 0.9 and len(calls) == 1  # every point its own match
+    out = be(img, other, K, K)  # unrelated images: too few clear mutual matches to run LighterGlue
+    assert len(calls) == 1 and out.confidence == 0.0 and be.last_stats.model == "precheck"
+    assert be.last_stats.matches < 50 and "clear descriptor matches" in out.warnings[0]
+    _, (p0, p1) = be.estimate(img, other, K, K)  # the mutual matches stand in as the tentative ones
+    assert len(p0) == len(p1) == be.last_stats.matches
+    be = FeatureMatching(features="xfeat", precheck={})  # off: LighterGlue runs on every pair
+    calls = spied(be)
+    be(img, other, K, K)
+    assert len(calls) == 1 and be.last_stats.model != "precheck"
+    be = FeatureMatching(features="xfeat", precheck={"xfeat": MatcherPrecheck(0.8, 10**6)})
+    calls = spied(be)
+    assert be(img, img.copy(), K, K).confidence == 0.0 and calls == []  # a floor nothing reaches
+
+
 def test_the_strongest_keypoints_keep_their_order_and_descriptors():
     import torch
 

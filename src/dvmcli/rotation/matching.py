@@ -28,6 +28,7 @@ __all__ = [
     "CascadeGate",
     "FeatureMatching",
     "MatchStats",
+    "MatcherPrecheck",
     "cascade_pick",
     "matching_confidence",
     "second_stage_can_help",
@@ -48,6 +49,25 @@ DEFAULT_MAX_KEYPOINTS = 1024  # extracted per crop; the cascade's gate reads how
 # as well as all 1,024 on the validation sets (`scripts/keypoint_budget_probe.py`; docs/results.md).
 # ALIKED keeps all of its 1,024: with its 512 best its second-stage answers lost 1.1 deg on temple.
 _MATCH_KEYPOINTS = {"xfeat": 768}
+
+
+@dataclass(frozen=True)
+class MatcherPrecheck:
+    """When a learned matcher is not run: where plain mutual nearest neighbours of the same
+    descriptors are too few, its answer would not have been trusted either."""
+
+    min_similarity: float  # cosine floor of a mutual nearest neighbour
+    min_matches: int  # fewer such mutual matches between the points the matcher would see: skip it
+
+
+# Per extractor (not listed: never skipped). Chosen with scripts/matcher_precheck_probe.py on the
+# real and synth validation sets (docs/results.md, "When the matcher is skipped"): LighterGlue on
+# XFeat's 768 best points reached the fused default's confidence on no pair with fewer than 50
+# mutual neighbours at cosine >= 0.8 (the fewest of a pair it answered: 59); LightGlue on ALIKED
+# answered no pair with fewer than 10 at cosine >= 0.7 (the fewest it answered: 13). Skipping there
+# left every set's mean error as it was; one more (60, 15) cost 0.47 deg on the textured synth
+# test split, 1.6 on fox.
+_PRECHECK = {"xfeat": MatcherPrecheck(0.8, 50), "aliked-n16": MatcherPrecheck(0.7, 10)}
 # A crop is made at most this many times larger than the object's square in the image (then
 # at least MIN_INPUT_SIZE): upsampling adds no detail, only pixels to run the networks on.
 DEFAULT_MAX_UPSAMPLE: float | None = 4.0
@@ -87,7 +107,7 @@ class MatchStats:
     keypoints: tuple[int, int]  # keypoints in the reference and query crops
     matches: int  # tentative matches
     inliers: int  # inliers of the chosen model
-    model: str  # "essential", "rotation" or "none"
+    model: str  # "essential", "rotation", "none", or "precheck" (the matcher was skipped: MatcherPrecheck)
 
 
 @dataclass(frozen=True)
@@ -168,6 +188,7 @@ class FeatureMatching:
         gate: CascadeGate = GATE,
         max_upsample: float | None = DEFAULT_MAX_UPSAMPLE,
         match_keypoints: int | None = None,
+        precheck: dict[str, MatcherPrecheck] | None = None,
         **_: object,
     ) -> None:
         from dvmcli.features import compute_dtype, default_matcher, get_extractor, get_matcher, weight_files
@@ -205,6 +226,10 @@ class FeatureMatching:
             min(self.max_keypoints, int(match_keypoints or _MATCH_KEYPOINTS.get(n, self.max_keypoints)))
             for n, _ in self._stage_names
         ]
+        # Per stage: when its learned matcher is skipped (None: always run; mutual nearest
+        # neighbours are no learned matcher and are never pre-checked).
+        checks = _PRECHECK if precheck is None else precheck
+        self.precheck = [None if m == "mnn" else checks.get(n) for n, m in self._stage_names]
         self.gate = gate  # when a later cascade stage runs
         self.max_upsample = max_upsample  # crop side <= this x the object's square (None: input_size)
         files = tuple(dict.fromkeys(f for n, m in self._stage_names for f in weight_files(n, m)))
@@ -250,6 +275,14 @@ class FeatureMatching:
         n_kp = (len(f0), len(f1))  # what was extracted: the gate's evidence of texture
         k = self.match_keypoints[i]
         f0, f1 = f0.strongest(k), f1.strongest(k)
+        check = self.precheck[i]
+        if check is not None:
+            from dvmcli.features.matchers import MutualNearestNeighbour
+
+            mnn = MutualNearestNeighbour(ratio=1.0, min_similarity=check.min_similarity)(f0, f1)
+            if len(mnn) < check.min_matches:
+                pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
+                return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts
         m = matcher(f0, f1)
         sol = None
         p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
@@ -280,9 +313,12 @@ class FeatureMatching:
         sol, conf, self.last_stats, pts = cascade_pick(runs(), lambda run: run[1])
         if sol is None:
             st = self.last_stats
-            why = (
-                f"only {st.matches} feature matches" if st.matches < 8 else "no consistent two-view geometry"
-            )
+            if st.model == "precheck":
+                why = f"only {st.matches} clear descriptor matches"
+            elif st.matches < 8:
+                why = f"only {st.matches} feature matches"
+            else:
+                why = "no consistent two-view geometry"
             return RotationEstimate(np.eye(3), 0.0, (f"{why}; rotation unknown",)), pts
         warns = ("few consistent matches; rotation unreliable",) if conf < 0.3 else ()
         return RotationEstimate(sol.R, conf, warns), pts
