@@ -228,8 +228,14 @@ class FeatureMatching:
         ]
         # Per stage: when its learned matcher is skipped (None: always run; mutual nearest
         # neighbours are no learned matcher and are never pre-checked).
+        from dvmcli.features.matchers import MutualNearestNeighbour
+
         checks = _PRECHECK if precheck is None else precheck
         self.precheck = [None if m == "mnn" else checks.get(n) for n, m in self._stage_names]
+        self._mutual = [
+            None if c is None else MutualNearestNeighbour(ratio=1.0, min_similarity=c.min_similarity)
+            for c in self.precheck
+        ]
         self.gate = gate  # when a later cascade stage runs
         self.max_upsample = max_upsample  # crop side <= this x the object's square (None: input_size)
         files = tuple(dict.fromkeys(f for n, m in self._stage_names for f in weight_files(n, m)))
@@ -277,9 +283,7 @@ class FeatureMatching:
         f0, f1 = f0.strongest(k), f1.strongest(k)
         check = self.precheck[i]
         if check is not None:
-            from dvmcli.features.matchers import MutualNearestNeighbour
-
-            mnn = MutualNearestNeighbour(ratio=1.0, min_similarity=check.min_similarity)(f0, f1)
+            mnn = self._mutual[i](f0, f1)
             if len(mnn) < check.min_matches:
                 pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
                 return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts
