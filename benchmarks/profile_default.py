@@ -24,7 +24,6 @@ import numpy as np
 import torch
 
 from dvmcli.api import Estimator
-from dvmcli.features.matchers import MutualNearestNeighbour
 from dvmcli.io.images import load_image
 from dvmcli.io.pairs import read_pairs
 from dvmcli.rotation.matching import MatchStats, matching_confidence, second_stage_can_help
@@ -55,10 +54,8 @@ def profile_pair(est: Estimator, spec) -> dict:
         f1, ms[f"{tag}_query"] = clock(ex, qc)
         n_kp = (len(f0), len(f1))
         f0, f1 = f0.strongest(m.match_keypoints[i]), f1.strongest(m.match_keypoints[i])
-        check = m.precheck[i]
-        mnn = MutualNearestNeighbour(ratio=1.0, min_similarity=check.min_similarity if check else 0.0)
-        pre, ms[f"{tag}_precheck"] = clock(mnn, f0, f1)
-        skipped.append(check is not None and len(pre) < check.min_matches)
+        checked, ms[f"{tag}_precheck"] = clock(m.mutual_check, i, f0, f1)
+        skipped.append(checked is not None and checked[1])
         # The matcher and solver are timed on every pair; the default skips them where the check says.
         mm, ms[f"{tag}_match"] = clock(mt, f0, f1)
         p0, p1 = f0.keypoints[mm.idx0], f1.keypoints[mm.idx1]

@@ -275,18 +275,26 @@ class FeatureMatching:
             self._cache.popitem(last=False)
         return f
 
+    def mutual_check(self, i: int, f0, f1):
+        """Stage ``i``'s :class:`MatcherPrecheck` on the features its matcher would see:
+        ``(mutual matches, skip the matcher)``, or None where the stage has no check."""
+        check = self.precheck[i]
+        if check is None:
+            return None
+        mnn = self._mutual[i](f0, f1)
+        return mnn, len(mnn) < check.min_matches
+
     def _stage(self, i: int, ref_crop, query_crop, K_ref, K_query):
         extractor, matcher = self.stage(i)
         f0, f1 = self._extract(extractor, ref_crop), self._extract(extractor, query_crop)
         n_kp = (len(f0), len(f1))  # what was extracted: the gate's evidence of texture
         k = self.match_keypoints[i]
         f0, f1 = f0.strongest(k), f1.strongest(k)
-        check = self.precheck[i]
-        if check is not None:
-            mnn = self._mutual[i](f0, f1)
-            if len(mnn) < check.min_matches:
-                pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
-                return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts
+        checked = self.mutual_check(i, f0, f1)
+        if checked is not None and checked[1]:
+            mnn = checked[0]
+            pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
+            return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts
         m = matcher(f0, f1)
         sol = None
         p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
