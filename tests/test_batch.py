@@ -11,7 +11,7 @@ import time
 import pytest
 from click.testing import CliRunner
 
-from dvmcli.batch import DuplicateId, group_by_reference, parse_shard, shard_items, shard_of
+from dvmcli.batch import DuplicateId, group_by_reference, parse_shard, reference_order, shard_items, shard_of
 from dvmcli.batch.ray_engine import ray_available
 from dvmcli.cli import cli
 from dvmcli.errors import InputError
@@ -32,8 +32,9 @@ def run(*args):
     return CliRunner().invoke(cli, [str(a) for a in args])
 
 
-def pairs_file(tmp_path, n: int, broken: bool = False):
-    """n pairs over the three bundled examples (GT boxes), optionally with a broken line and a duplicate."""
+def pairs_file(tmp_path, n: int, broken: bool = False, own_references: bool = False):
+    """n pairs over the three bundled examples (GT boxes), optionally with a broken line and a
+    duplicate; ``own_references``: every pair's reference box a little different (one group each)."""
     names = ("duck", "domino", "soccerball")
     lines = []
     for i in range(n):
@@ -41,6 +42,8 @@ def pairs_file(tmp_path, n: int, broken: bool = False):
         g = json.loads((ex / "gt.json").read_text())
         rec = {"id": f"p{i:02d}", "ref": str(ex / "ref.png"), "query": str(ex / "query.png"),
                "K": str(ex / "K.json"), "bbox": g["bbox"], "ref_bbox": g["ref_bbox"]}  # fmt: skip
+        if own_references:
+            rec["ref_bbox"] = [v + (i // 3) * 0.25 for v in g["ref_bbox"]]
         lines.append(json.dumps(rec))
     if broken:
         lines[1:1] = ["{not json"]
@@ -99,26 +102,31 @@ def test_worker_processes_write_what_one_process_writes(tmp_path):
     assert r.exit_code == 2 and "--workers is for the local engine" in r.output
 
 
-def test_pairs_that_share_a_reference_are_grouped_in_order():
+def test_pairs_that_share_a_reference_are_brought_together_and_grouped():
     def item(i, ref, box=None):
         return f"p{i}", {"ref": ref, "query": f"q{i}.png", "ref_bbox": box, "K_ref": None}
 
-    items = [item(0, "a.png"), item(1, "a.png"), item(2, "a.png", [0, 0, 5, 5]), item(3, "b.png"),
+    items = [item(0, "a.png"), item(1, "b.png"), item(2, "a.png", [0, 0, 5, 5]), item(3, "a.png"),
              ("bad", InputError("unreadable")), item(5, "b.png"), item(6, "b.png"),
-             item(7, "b.png")]  # fmt: skip
+             item(7, "a.png")]  # fmt: skip
     items.append(("p6", DuplicateId("p6", items[-2][1])))
+    order = reference_order(items)
+    # each reference's pairs at its first's place; another box is another reference crop;
+    # an unreadable line or a duplicate stays where it was among the buckets
+    assert [pid for pid, _ in order] == ["p0", "p3", "p7", "p1", "p5", "p6", "p2", "bad", "p6"]
+    assert sorted(map(str, order)) == sorted(map(str, items))
     groups = group_by_reference(items, max_group=2)
     assert [[pid for pid, _ in g] for g in groups] == [
-        ["p0", "p1"],
-        ["p2"],
-        ["p3"],
-        ["bad"],
-        ["p5", "p6"],
+        ["p0", "p3"],
         ["p7"],
+        ["p1", "p5"],
         ["p6"],
-    ]  # another box is another reference crop; an unreadable line or a duplicate stands alone
-    assert [it for g in groups for it in g] == items
-    assert group_by_reference([]) == []
+        ["p2"],
+        ["bad"],
+        ["p6"],
+    ]
+    assert [it for g in groups for it in g] == order
+    assert group_by_reference([]) == [] and reference_order([]) == []
 
 
 def test_default_workers_follow_cores_and_pairs(monkeypatch):
@@ -150,7 +158,9 @@ def test_ray_engine_output_equals_the_local_engine(tmp_path, local_ray):
     assert r1.exit_code == r2.exit_code == 1  # the broken and duplicate lines
     assert local.read_bytes() == remote.read_bytes()
     ids = [x["id"] for x in load_results(remote)]
-    assert ids[:2] == ["p00", "line-2"] and ids.count("p00") == 2  # a duplicate line keeps its error record
+    # the pairs of one reference together; the broken line where it was among them, and a
+    # duplicate line keeps its error record
+    assert ids == ["p00", "p03", "line-2", "p01", "p04", "p02", "p05", "p00"]
 
 
 def _worker_pid() -> int | None:
@@ -168,7 +178,7 @@ def _worker_pid() -> int | None:
 
 @needs_ray
 def test_a_killed_ray_worker_loses_and_doubles_nothing(tmp_path, local_ray):
-    p = pairs_file(tmp_path, 18)
+    p = pairs_file(tmp_path, 18, own_references=True)  # 18 groups, so the kill comes mid-run
     out = tmp_path / "ray.jsonl"
     killed, finished = [], threading.Event()
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -149,6 +150,9 @@ class Estimator:
         self.config = config
         self.rotation = rotation_backend
         self._detectors: dict[str, Any] = {}
+        # The latest reference found from a prompt: (key, box, warning or None). Pairs that
+        # share a reference (dvm batch and eval run them together) detect it once.
+        self._ref_box: tuple[tuple, Detection, str | None] | None = None
 
     @classmethod
     def from_pretrained(
@@ -212,15 +216,27 @@ class Estimator:
         name = self.config.detector or self.config.default_detector
         if prompt is None or self.config.ref_detection == "never" or name in ("given", "full-image"):
             return full
+        digest = hashlib.blake2b(np.ascontiguousarray(ref_img).data, digest_size=16).digest()
+        key = (ref_img.shape, digest, str(prompt), name)
+        if self._ref_box is None or self._ref_box[0] != key:
+            self._ref_box = (key, *self._find_reference(ref_img, prompt, name, full))
+        box, warning = self._ref_box[1:]
+        if warning is not None:
+            warnings.append(warning)
+        return box
+
+    def _find_reference(self, ref_img: np.ndarray, prompt: str, name: str, full: Detection):
+        """``_reference_box``'s answer, uncached: ``(box, warning or None)``."""
+        h, w = ref_img.shape[:2]
         det = self._detector(name)(ref_img, prompt=prompt)
         x0, y0, x1, y1 = det.xyxy
         if det.source != "detector" or (x1 - x0) * (y1 - y0) >= self.config.ref_centred_area * w * h:
-            return full
-        warnings.append(
+            return full, None
+        warning = (
             f"no ref_bbox: the detector found the object in the reference from the prompt "
             f"({', '.join(f'{v:.0f}' for v in det.xyxy)})"
         )
-        return Detection(det.xyxy, det.score, None, "detector")
+        return Detection(det.xyxy, det.score, None, "detector"), warning
 
     def __call__(
         self,

@@ -35,6 +35,7 @@ __all__ = [
     "pairs_items",
     "parse_shard",
     "pending_items",
+    "reference_order",
     "run_local",
     "safe_name",
     "shard_items",
@@ -215,17 +216,32 @@ def _reference_key(spec: dict | InputError) -> str | None:
     return json.dumps([spec.get("ref"), spec.get("ref_bbox"), spec.get("K_ref")], sort_keys=True)
 
 
+def reference_order(items: list[Item]) -> list[Item]:
+    """``items`` with the pairs that share a reference (image, box and intrinsics) brought
+    together: each reference's pairs at the place of its first, in input order among
+    themselves; unreadable lines and duplicates keep their own place.
+
+    A pairs file in any order then extracts each reference once (the feature cache keeps
+    the latest crops); the results carry their ids, so their order is free.
+    """
+    buckets: dict[object, list[Item]] = {}
+    for n, (pid, spec) in enumerate(items):
+        key = _reference_key(spec)
+        buckets.setdefault(("line", n) if key is None else key, []).append((pid, spec))
+    return [it for bucket in buckets.values() for it in bucket]
+
+
 def group_by_reference(items: list[Item], max_group: int = MAX_GROUP) -> list[list[Item]]:
-    """Consecutive items that share a reference, in input order, as groups of at most ``max_group``.
+    """The items in :func:`reference_order`, as groups of at most ``max_group`` that share a
+    reference; unreadable lines and duplicates are groups of their own.
 
     An engine hands each group to one worker, whose feature cache then extracts the
-    reference once for the whole group (a folder run, or a pairs file sorted by
-    reference); unreadable lines are groups of their own. Concatenated, the groups
-    are ``items`` again.
+    reference once for the whole group. Concatenated, the groups are
+    ``reference_order(items)``.
     """
     groups: list[list[Item]] = []
     last = None
-    for pid, spec in items:
+    for pid, spec in reference_order(items):
         key = _reference_key(spec)
         if groups and key is not None and key == last and len(groups[-1]) < max_group:
             groups[-1].append((pid, spec))
@@ -236,8 +252,8 @@ def group_by_reference(items: list[Item], max_group: int = MAX_GROUP) -> list[li
 
 
 def run_local(est, items: Iterable[Item], writer: ResultsWriter, advance: Callable[[], None]) -> None:
-    """Estimate the items one after the other in this process."""
-    for pid, spec in items:
+    """Estimate the items one after the other in this process, in :func:`reference_order`."""
+    for pid, spec in reference_order(list(items)):
         writer.write(estimate_item(est, pid, spec), repeat=isinstance(spec, DuplicateId))
         advance()
 

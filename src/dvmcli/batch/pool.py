@@ -83,7 +83,8 @@ def run_processes(
     workers: int = 2,
     threads_per_worker: int = 1,
 ) -> None:
-    """Estimate ``items`` in ``workers`` processes; results reach ``writer`` in input order.
+    """Estimate ``items`` in ``workers`` processes; results reach ``writer`` in
+    :func:`~dvmcli.batch.reference_order`.
 
     Raises:
         InputError: a worker could not start (its first line).
@@ -99,7 +100,7 @@ def run_processes(
     ) as pool:  # fmt: skip
         # Pairs that share a reference go to one worker together (its feature cache then
         # extracts the reference once). Unreadable and duplicate lines need no worker, but
-        # keep their place in the output.
+        # keep their place in that order.
         groups = group_by_reference(items)
         futures = [None if isinstance(g[0][1], InputError) else pool.submit(_work, g) for g in groups]
         try:

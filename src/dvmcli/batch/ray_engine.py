@@ -1,9 +1,9 @@
 """The Ray engine of `dvm batch`: a Ray dataset of pairs through a pool of estimator actors.
 
 Each actor builds one :class:`~dvmcli.api.Estimator` (weights loaded once) and
-estimates one group of pairs per call (consecutive pairs that share a reference,
+estimates one group of pairs per call (pairs that share a reference,
 :func:`~dvmcli.batch.group_by_reference`, so the reference is extracted once);
-results stream back to the driver in input order and go through the same
+results stream back to the driver in the groups' order and go through the same
 :class:`~dvmcli.batch.ResultsWriter` as the local engine, so the output file and
 ``--resume`` keep their guarantees. Ray Data restarts an actor whose process
 dies and runs its group again; the writer keeps
@@ -20,7 +20,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference, reference_order
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -84,7 +84,8 @@ def run_ray(
     address: str | None = None,
     threads_per_actor: int = 1,
 ) -> None:
-    """Estimate ``items`` on ``actors`` Ray actors; results reach ``writer`` in input order."""
+    """Estimate ``items`` on ``actors`` Ray actors; results reach ``writer`` in
+    :func:`~dvmcli.batch.reference_order`."""
     if not ray_available():
         raise InputError("the ray engine needs the optional extra: pip install 'dvmcli[ray]'")
     import ray.data
@@ -95,7 +96,7 @@ def run_ray(
     if good:
         _init_ray(address)
         ctx = ray.data.DataContext.get_current()
-        ctx.execution_options.preserve_order = True  # results in input order, as the local engine's
+        ctx.execution_options.preserve_order = True  # results in the groups' order, as the local engine's
         ctx.enable_progress_bars = False  # the CLI draws its own
         ds = ray.data.from_items(groups, override_num_blocks=min(len(groups), 4 * actors))
         ds = ds.map_batches(
@@ -109,7 +110,7 @@ def run_ray(
         rows = ds.iter_rows()
         results = (rec for row in rows for rec in json.loads(str(row["result"])))
     # Unreadable and duplicate lines need no worker; they keep their place in the output.
-    for pid, spec in items:
+    for pid, spec in reference_order(items):
         rec = estimate_item(None, pid, spec) if isinstance(spec, InputError) else next(results)
         writer.write(rec, repeat=isinstance(spec, DuplicateId))
         advance()

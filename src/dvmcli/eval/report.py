@@ -16,9 +16,16 @@ __all__ = ["plot_histogram", "run_pairs"]
 def run_pairs(
     estimator, pairs: list[dict], base: Path, progress: Callable[[], None] | None = None
 ) -> list[dict]:
-    """Estimate every pair (rows in the pairs-file format); failures become error records."""
-    out = []
-    for i, row in enumerate(pairs, 1):
+    """Estimate every pair (rows in the pairs-file format); failures become error records.
+
+    The pairs run in :func:`~dvmcli.batch.reference_order` (each reference's features are
+    extracted once, as in `dvm batch`); the records come back in input order.
+    """
+    from dvmcli.batch import reference_order
+
+    out: list[dict | None] = [None] * len(pairs)
+    for n, row in reference_order([(str(n), row) for n, row in enumerate(pairs)]):
+        i = int(n) + 1
         pid = str(row.get("id", f"line-{i}"))
         try:
             spec = parse_pair(row, base, i)
@@ -26,9 +33,9 @@ def run_pairs(
                 spec.ref, spec.query, prompt=spec.prompt, K=spec.K, K_ref=spec.K_ref, bbox=spec.bbox,
                 ref_bbox=spec.ref_bbox, ref_rotation=spec.ref_rotation, ref_depth=spec.ref_depth, id=spec.id,
             )  # fmt: skip
-            out.append(res.to_dict())
+            out[i - 1] = res.to_dict()
         except Exception as exc:  # a failed pair is scored as a failure, not a crash
-            out.append({"id": pid, "ref": row.get("ref"), "query": row.get("query"), "error": str(exc)})
+            out[i - 1] = {"id": pid, "ref": row.get("ref"), "query": row.get("query"), "error": str(exc)}
         if progress:
             progress()
     return out

@@ -80,7 +80,7 @@ MIN_INPUT_SIZE = 128
 CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
 
 
-FEATURE_CACHE = 4  # features of this many of the latest crops are kept (per backend)
+FEATURE_CACHE = 4  # features of this many of the latest crops are kept (per extractor)
 # A cascade stops at the first extractor this confident (P(error < 15 deg)). With XFeat's 768
 # points its confidence reads lower than with 1,024 (fewer inliers for the same answer): at 0.5
 # the second stage ran on 31 of the 60 fox pairs instead of 24, at 0.4 on 25.
@@ -243,9 +243,10 @@ class FeatureMatching:
         shas = [s for s in (sha256(f) for f in files) if s]
         self.sha256 = shas[0] if len(shas) == 1 else ("+".join(s[:16] for s in shas) or None)
         self.last_stats: MatchStats | None = None  # of the latest call, for calibration scripts
-        # Features of the latest crops by content: a batch against one reference (folder
-        # mode, several queries of one object) extracts the reference once.
-        self._cache: OrderedDict[tuple, object] = OrderedDict()
+        # Features of the latest crops by content, per extractor (so that a pair the first
+        # stage answers does not push the reference out of the second stage's): a batch
+        # against one reference (folder mode, a pairs file in reference_order) extracts it once.
+        self._cache: dict[int, OrderedDict[tuple, object]] = {}
 
     def crop_size(self, side_px: float) -> int:
         """Crop side for an object square of ``side_px`` image pixels: ``input_size``, or less where
@@ -265,14 +266,15 @@ class FeatureMatching:
 
     def _extract(self, extractor, crop: np.ndarray):
         digest = hashlib.blake2b(np.ascontiguousarray(crop).data, digest_size=16).digest()
-        key = (id(extractor), crop.shape, digest)
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
+        key = (crop.shape, digest)
+        cache = self._cache.setdefault(id(extractor), OrderedDict())
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
         f = extractor(crop)
-        self._cache[key] = f
-        while len(self._cache) > FEATURE_CACHE:
-            self._cache.popitem(last=False)
+        cache[key] = f
+        while len(cache) > FEATURE_CACHE:
+            cache.popitem(last=False)
         return f
 
     def mutual_check(self, i: int, f0, f1):
