@@ -218,7 +218,8 @@ def test_a_cascade_runs_its_second_extractor_only_where_the_first_is_unsure():
 def test_the_first_stage_matches_its_best_points_and_the_gate_reads_all_it_extracted():
     from dvmcli.rotation.matching import FeatureMatching
 
-    be = FeatureMatching(features="xfeat,aliked-n16")
+    # (the easy-pair rule off: the same image twice would be one)
+    be = FeatureMatching(features="xfeat,aliked-n16", precheck={})
     assert be.match_keypoints == [768, 1024]  # XFeat's best 768 go to LighterGlue, ALIKED's 1,024
     assert FeatureMatching(features="xfeat", match_keypoints=300).match_keypoints == [300]
     assert FeatureMatching(features="xfeat", max_keypoints=500).match_keypoints == [500]  # never above it
@@ -254,7 +255,8 @@ def test_the_learned_matcher_is_skipped_where_plain_mutual_matches_are_too_few()
 
     be = FeatureMatching(features="xfeat")
     calls = spied(be)
-    assert be(img, img.copy(), K, K).confidence > 0.9 and len(calls) == 1  # every point its own match
+    # every point its own match: an easy pair, on which LighterGlue sees only the 512 best points
+    assert be(img, img.copy(), K, K).confidence > 0.9 and calls == [512]
     out = be(img, other, K, K)  # unrelated images: too few clear mutual matches to run LighterGlue
     assert len(calls) == 1 and out.confidence == 0.0 and be.last_stats.model == "precheck"
     assert be.last_stats.matches < 50 and "clear descriptor matches" in out.warnings[0]
@@ -267,6 +269,12 @@ def test_the_learned_matcher_is_skipped_where_plain_mutual_matches_are_too_few()
     be = FeatureMatching(features="xfeat", precheck={"xfeat": MatcherPrecheck(0.8, 10**6)})
     calls = spied(be)
     assert be(img, img.copy(), K, K).confidence == 0.0 and calls == []  # a floor nothing reaches
+    be = FeatureMatching(features="xfeat", precheck={"xfeat": MatcherPrecheck(0.8, 50, 10**6, 512)})
+    calls = spied(be)
+    assert be(img, img.copy(), K, K).confidence > 0.9 and calls == [768]  # not easy: the full 768
+    check = MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512)
+    assert [check.verdict(n) for n in (49, 50, 249, 250)] == ["skip", "run", "run", "easy"]
+    assert MatcherPrecheck(0.8, 50).verdict(10**6) == "run"  # no easy rule
 
 
 def test_the_strongest_keypoints_keep_their_order_and_descriptors():

@@ -53,11 +53,23 @@ _MATCH_KEYPOINTS = {"xfeat": 768}
 
 @dataclass(frozen=True)
 class MatcherPrecheck:
-    """When a learned matcher is not run: where plain mutual nearest neighbours of the same
-    descriptors are too few, its answer would not have been trusted either."""
+    """When a learned matcher is not run, or runs on fewer points: where plain mutual nearest
+    neighbours of the same descriptors are too few, its answer would not have been trusted
+    either; where they are many, the pair is easy and its best points match it as well."""
 
     min_similarity: float  # cosine floor of a mutual nearest neighbour
     min_matches: int  # fewer such mutual matches between the points the matcher would see: skip it
+    easy_matches: int | None = None  # at least this many: the matcher sees only ...
+    easy_keypoints: int | None = None  # ... the best-scored this many points per crop (None: no such rule)
+
+    def verdict(self, n_mutual: int) -> str:
+        """What the matcher does at ``n_mutual`` mutual matches: "skip" (not run), "easy" (runs
+        on ``easy_keypoints`` a crop) or "run"."""
+        if n_mutual < self.min_matches:
+            return "skip"
+        if None not in (self.easy_keypoints, self.easy_matches) and n_mutual >= self.easy_matches:
+            return "easy"
+        return "run"
 
 
 # Per extractor (not listed: never skipped). Chosen with scripts/matcher_precheck_probe.py on the
@@ -66,8 +78,14 @@ class MatcherPrecheck:
 # mutual neighbours at cosine >= 0.8 (the fewest of a pair it answered: 59); LightGlue on ALIKED
 # answered no pair with fewer than 10 at cosine >= 0.7 (the fewest it answered: 13). Skipping there
 # left every set's mean error as it was; one more (60, 15) cost 0.47 deg on the textured synth
-# test split, 1.6 on fox.
-_PRECHECK = {"xfeat": MatcherPrecheck(0.8, 50), "aliked-n16": MatcherPrecheck(0.7, 10)}
+# test split, 1.6 on fox. Where XFeat has at least 250 (easy pairs: most of temple's), LighterGlue
+# on its 512 best points gave the answers of 768 (replayed means within 0.1 deg on every set) at
+# about half the matcher's cost; from 150 down it began to cost fox 0.2 deg and co3d-apple more
+# second-stage runs.
+_PRECHECK = {
+    "xfeat": MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512),
+    "aliked-n16": MatcherPrecheck(0.7, 10),
+}
 # A crop is made at most this many times larger than the object's square in the image (then
 # at least MIN_INPUT_SIZE): upsampling adds no detail, only pixels to run the networks on.
 DEFAULT_MAX_UPSAMPLE: float | None = 4.0
@@ -279,12 +297,13 @@ class FeatureMatching:
 
     def mutual_check(self, i: int, f0, f1):
         """Stage ``i``'s :class:`MatcherPrecheck` on the features its matcher would see:
-        ``(mutual matches, skip the matcher)``, or None where the stage has no check."""
+        ``(mutual matches, verdict)`` (:meth:`MatcherPrecheck.verdict`), or None where the
+        stage has no check."""
         check = self.precheck[i]
         if check is None:
             return None
         mnn = self._mutual[i](f0, f1)
-        return mnn, len(mnn) < check.min_matches
+        return mnn, check.verdict(len(mnn))
 
     def _stage(self, i: int, ref_crop, query_crop, K_ref, K_query):
         extractor, matcher = self.stage(i)
@@ -293,10 +312,13 @@ class FeatureMatching:
         k = self.match_keypoints[i]
         f0, f1 = f0.strongest(k), f1.strongest(k)
         checked = self.mutual_check(i, f0, f1)
-        if checked is not None and checked[1]:
+        if checked is not None and checked[1] == "skip":
             mnn = checked[0]
             pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
             return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts
+        if checked is not None and checked[1] == "easy":
+            k = self.precheck[i].easy_keypoints
+            f0, f1 = f0.strongest(k), f1.strongest(k)
         m = matcher(f0, f1)
         sol = None
         p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
