@@ -116,6 +116,36 @@ def test_random_networks_have_the_documented_shapes(name):
     torch.testing.assert_close(d.descriptors.norm(dim=0), torch.ones(d.descriptors.shape[1:]))
 
 
+@pytest.mark.parametrize(
+    ("name", "pretrained", "shape"),
+    [("aliked-n16", False, (96, 128)), ("aliked-t16", False, (64, 64)),
+     pytest.param("aliked-n16", True, (256, 256), marks=needs_wheels)],
+)  # fmt: skip
+def test_alikeds_sparse_forward_gives_kornias_features(name, pretrained, shape):
+    """Keypoints, scores and descriptors of the forward without the dense map equal kornia's
+    (random weights: every layer's arithmetic; the wheel's: the points the matcher sees)."""
+    from dvmcli.features.aliked_sparse import sparse_forward, supports_sparse
+    from dvmcli.features.extractors import _to_tensor
+
+    torch.manual_seed(0)
+    ex = get_extractor(name, max_keypoints=200, pretrained=pretrained)
+    img = textured(max(shape), seed=4)[: shape[0], : shape[1]]
+    x = _to_tensor(img).contiguous(memory_format=torch.channels_last)
+    assert supports_sparse(x) and not supports_sparse(x[..., :-8])
+    assert not supports_sparse(x.expand(2, -1, -1, -1))  # one image at a time
+    with torch.inference_mode():
+        ref = ex.model(x)[0]
+        kp, desc, scores = sparse_forward(ex.model, x)
+    assert len(kp) == len(ref.keypoints) > 20
+    torch.testing.assert_close(kp, ref.keypoints, atol=1e-3, rtol=0)
+    torch.testing.assert_close(scores, ref.keypoint_scores, atol=1e-4, rtol=0)
+    torch.testing.assert_close(desc, ref.descriptors, atol=1e-4, rtol=0)
+    f = ex(img)  # the extractor takes this path for sides that are multiples of 32
+    np.testing.assert_allclose(f.keypoints, kp.double().numpy() + 0.5)
+    odd = ex(img[:, :-8])  # and kornia's (padded) forward for the others
+    assert len(odd) > 20 and odd.image_size == (shape[1] - 8, shape[0])
+
+
 def test_sift_features_and_dense_grid():
     ex = get_extractor("sift")
     img = textured(128)
