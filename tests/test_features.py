@@ -146,6 +146,29 @@ def test_alikeds_sparse_forward_gives_kornias_features(name, pretrained, shape):
     assert len(odd) > 20 and odd.image_size == (shape[1] - 8, shape[0])
 
 
+def test_folded_batch_norms_compute_what_the_network_did():
+    from kornia.feature.xfeat import XFeatModel
+
+    from dvmcli.features.extractors import fold_batchnorm
+
+    torch.manual_seed(0)
+    net = XFeatModel().eval()
+    for m in net.modules():  # statistics away from the identity, so that folding them matters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    x = torch.from_numpy(textured(64, seed=2)).permute(2, 0, 1)[None].float() / 255
+    with torch.inference_mode():
+        before = net(x)
+        folded = fold_batchnorm(net)
+        after = folded(x)
+    assert folded is net and not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    for a, b in zip(before, after, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    training = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4))  # train mode: kept
+    assert isinstance(fold_batchnorm(training)[1], torch.nn.BatchNorm2d)
+
+
 def test_sift_features_and_dense_grid():
     ex = get_extractor("sift")
     img = textured(128)

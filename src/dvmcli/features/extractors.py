@@ -16,7 +16,9 @@ from dvmcli.errors import InputError, WeightsError
 from dvmcli.features.base import EXTRACTORS, DenseFeatures, Features, autocast, compute_dtype
 from dvmcli.features.sources import load_weights
 
-__all__ = ["ALIKEDExtractor", "DISKExtractor", "SIFTExtractor", "XFeatExtractor", "build_module"]
+__all__ = [
+    "ALIKEDExtractor", "DISKExtractor", "SIFTExtractor", "XFeatExtractor", "build_module", "fold_batchnorm",
+]  # fmt: skip
 
 DEFAULT_MAX_KEYPOINTS = 2048  # enough for an object crop; LightGlue's cost grows with it
 
@@ -32,6 +34,27 @@ def build_module(
             first = str(exc).splitlines()[0]
             raise WeightsError(f"{what}: the weights do not fit the network ({first})") from None
     return module.eval()
+
+
+def fold_batchnorm(module: torch.nn.Module) -> torch.nn.Module:
+    """Fold every eval-mode ``BatchNorm2d`` that directly follows a ``Conv2d`` in an
+    ``nn.Sequential`` into that convolution (an identity stands in its place), in place.
+
+    In eval mode the norm is a per-channel affine map, so the folded convolution computes
+    the same outputs up to float rounding, without a memory pass over each map. For
+    inference only: a folded module no longer has the norm's statistics to train.
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for child in module.children():
+        if isinstance(child, torch.nn.Sequential):
+            for i in range(len(child) - 1):
+                conv, bn = child[i], child[i + 1]
+                norm = isinstance(bn, torch.nn.BatchNorm2d) and not bn.training
+                if isinstance(conv, torch.nn.Conv2d) and norm:
+                    child[i], child[i + 1] = fuse_conv_bn_eval(conv, bn), torch.nn.Identity()
+        fold_batchnorm(child)
+    return module
 
 
 def _check_image(image: np.ndarray) -> np.ndarray:
@@ -85,6 +108,9 @@ class XFeatExtractor:
         self.dtype = compute_dtype(precision)  # of the sparse path; dense maps stay float32
         self.model = XFeat(top_k=self.max_keypoints, detection_threshold=0.05)
         build_module(self.model.net, load_weights("xfeat") if pretrained else None, "XFeat")
+        # Its 23 batch norms folded into their convolutions: 0.81x the time a 512 px crop (two
+        # threads, interleaved), the same keypoints, descriptors and scores within 2e-6.
+        fold_batchnorm(self.model.net)
         # Channels-last convolutions run about 30% faster on CPU (16.7 vs 23.7 ms at 512 px, 2 threads).
         self.model.net.to(memory_format=torch.channels_last)
         self.model.eval()
