@@ -127,6 +127,20 @@ def test_pairs_that_share_a_reference_are_brought_together_and_grouped():
     ]
     assert [it for g in groups for it in g] == order
     assert group_by_reference([]) == [] and reference_order([]) == []
+    kept = group_by_reference(items, max_group=2, reorder=False)  # as given: consecutive ones only
+    assert [it for g in kept for it in g] == items and [pid for pid, _ in kept[0]] == ["p0"]
+
+
+def test_benchmark_items_are_ordered_by_reference_within_each_pass(tmp_path):
+    from dvmcli.batch import example_items
+
+    rows = [{"id": f"p{i}", "ref": ref, "query": f"q{i}.png"} for i, ref in enumerate("aba")]
+    p = tmp_path / "pairs.jsonl"
+    p.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    items = example_items(7, p)
+    # a pass extracts each reference once; a pair's copy comes a pass later, not next to it
+    assert [pid for pid, _ in items] == ["p0-00000", "p2-00001", "p1-00002", "p0-00003", "p2-00004",
+                                         "p1-00005", "p0-00006"]  # fmt: skip
 
 
 def test_default_workers_follow_cores_and_pairs(monkeypatch):

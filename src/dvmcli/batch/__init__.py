@@ -231,17 +231,20 @@ def reference_order(items: list[Item]) -> list[Item]:
     return [it for bucket in buckets.values() for it in bucket]
 
 
-def group_by_reference(items: list[Item], max_group: int = MAX_GROUP) -> list[list[Item]]:
-    """The items in :func:`reference_order`, as groups of at most ``max_group`` that share a
-    reference; unreadable lines and duplicates are groups of their own.
+def group_by_reference(
+    items: list[Item], max_group: int = MAX_GROUP, reorder: bool = True
+) -> list[list[Item]]:
+    """The items in :func:`reference_order` (``reorder=False``: as given), as groups of at most
+    ``max_group`` consecutive items that share a reference; unreadable lines and duplicates are
+    groups of their own.
 
     An engine hands each group to one worker, whose feature cache then extracts the
     reference once for the whole group. Concatenated, the groups are
-    ``reference_order(items)``.
+    ``reference_order(items)`` (or ``items``).
     """
     groups: list[list[Item]] = []
     last = None
-    for pid, spec in reference_order(items):
+    for pid, spec in reference_order(items) if reorder else items:
         key = _reference_key(spec)
         if groups and key is not None and key == last and len(groups[-1]) < max_group:
             groups[-1].append((pid, spec))
@@ -251,9 +254,13 @@ def group_by_reference(items: list[Item], max_group: int = MAX_GROUP) -> list[li
     return groups
 
 
-def run_local(est, items: Iterable[Item], writer: ResultsWriter, advance: Callable[[], None]) -> None:
-    """Estimate the items one after the other in this process, in :func:`reference_order`."""
-    for pid, spec in reference_order(list(items)):
+def run_local(
+    est, items: Iterable[Item], writer: ResultsWriter, advance: Callable[[], None], reorder: bool = True
+) -> None:
+    """Estimate the items one after the other in this process, in :func:`reference_order`
+    (``reorder=False``: as given)."""
+    items = list(items)
+    for pid, spec in reference_order(items) if reorder else items:
         writer.write(estimate_item(est, pid, spec), repeat=isinstance(spec, DuplicateId))
         advance()
 
@@ -290,9 +297,16 @@ def merge_results(inputs: list[Path], output: Path) -> dict:
 
 def example_items(n: int, pairs: Path | None = None) -> list[Item]:
     """``n`` pairs cycling over the lines of ``pairs`` (default: the bundled examples, with
-    their ground-truth boxes), for benchmarks; ids get a running number so none repeats."""
+    their ground-truth boxes), for benchmarks; ids get a running number so none repeats.
+
+    Each pass over the file is in :func:`reference_order` on its own, so that engines given
+    these items with ``reorder=False`` extract a reference once per pass, as a real run of
+    the file would, but never find a pair's query in the feature cache from its earlier
+    copy (which :func:`reference_order` of the whole list would bring next to it).
+    """
     pairs = Path(pairs) if pairs is not None else EXAMPLES / "pairs.jsonl"
     good = [(pid, spec) for pid, spec in pairs_items(pairs) if not isinstance(spec, InputError)]
+    good = reference_order(good)
     if not good:
         raise InputError(f"no readable pairs in {pairs}")
     return [(f"{good[i % len(good)][0]}-{i:05d}", good[i % len(good)][1]) for i in range(n)]

@@ -15,7 +15,8 @@ def bench_engines(config, items: list[Item], runs: tuple[tuple[str, int], ...]) 
     the Ray engine with ``n`` actors. The first run is the baseline of ``ratio_to_first``.
 
     Each run starts from nothing (its own estimator or workers, and a fresh local Ray for
-    each Ray run), writes to a temporary file, and is timed end to end.
+    each Ray run), writes to a temporary file, and is timed end to end. The items run in
+    the order given (:func:`~dvmcli.batch.example_items` orders each pass by reference).
     """
     import tempfile
     import time
@@ -30,17 +31,18 @@ def bench_engines(config, items: list[Item], runs: tuple[tuple[str, int], ...]) 
             with open(out, "w", encoding="utf-8") as fh:
                 writer = ResultsWriter(fh, set())
                 if engine == "local" and n == 1:
-                    run_local(Estimator.from_pretrained(config=config), items, writer, lambda: None)
+                    est = Estimator.from_pretrained(config=config)
+                    run_local(est, items, writer, lambda: None, reorder=False)
                 elif engine == "local":
                     from dvmcli.batch.pool import run_processes
 
-                    run_processes(config, items, writer, lambda: None, workers=n)
+                    run_processes(config, items, writer, lambda: None, workers=n, reorder=False)
                 else:
                     import ray
 
                     from dvmcli.batch.ray_engine import run_ray
 
-                    run_ray(config, items, writer, lambda: None, actors=n)
+                    run_ray(config, items, writer, lambda: None, actors=n, reorder=False)
                     ray.shutdown()
             wall = time.perf_counter() - t0
             rows.append({"engine": engine, "workers": n, "pairs": len(items), "wall_s": wall,

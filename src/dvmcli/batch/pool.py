@@ -82,6 +82,7 @@ def run_processes(
     *,
     workers: int = 2,
     threads_per_worker: int = 1,
+    reorder: bool = True,
 ) -> None:
     """Estimate ``items`` in ``workers`` processes; results reach ``writer`` in
     :func:`~dvmcli.batch.reference_order`.
@@ -101,7 +102,7 @@ def run_processes(
         # Pairs that share a reference go to one worker together (its feature cache then
         # extracts the reference once). Unreadable and duplicate lines need no worker, but
         # keep their place in that order.
-        groups = group_by_reference(items)
+        groups = group_by_reference(items, reorder=reorder)
         futures = [None if isinstance(g[0][1], InputError) else pool.submit(_work, g) for g in groups]
         try:
             for group, fut in zip(groups, futures, strict=True):

@@ -83,6 +83,7 @@ def run_ray(
     actors: int = 2,
     address: str | None = None,
     threads_per_actor: int = 1,
+    reorder: bool = True,
 ) -> None:
     """Estimate ``items`` on ``actors`` Ray actors; results reach ``writer`` in
     :func:`~dvmcli.batch.reference_order`."""
@@ -91,7 +92,7 @@ def run_ray(
     import ray.data
 
     good = [it for it in items if not isinstance(it[1], InputError)]
-    groups = [{"group": json.dumps(g)} for g in group_by_reference(good)]
+    groups = [{"group": json.dumps(g)} for g in group_by_reference(good, reorder=reorder)]
     results = iter(())
     if good:
         _init_ray(address)
@@ -110,7 +111,7 @@ def run_ray(
         rows = ds.iter_rows()
         results = (rec for row in rows for rec in json.loads(str(row["result"])))
     # Unreadable and duplicate lines need no worker; they keep their place in the output.
-    for pid, spec in reference_order(items):
+    for pid, spec in reference_order(items) if reorder else items:
         rec = estimate_item(None, pid, spec) if isinstance(spec, InputError) else next(results)
         writer.write(rec, repeat=isinstance(spec, DuplicateId))
         advance()
