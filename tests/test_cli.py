@@ -235,6 +235,10 @@ def test_bench_runs():
     r = run("bench", "--runs", "1", "--json", "--example", "mug", "--features", "xfeat")
     assert r.exit_code == 0 and "the mug example" in json.loads(r.stdout)["what"], r.stderr
     one_line_error(run("bench", "--example", "nope"), contains="bundled examples: domino, duck, mug")
+    r = run("bench", "--engine", "detect", "--runs", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert "lite detector" in d["what"] and d["detect_ms_median"] > 0 and d["known_reference_ms_median"] > 0
 
 
 def test_bench_batch_engine_times_one_and_several_processes(tmp_path):

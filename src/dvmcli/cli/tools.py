@@ -27,7 +27,7 @@ from dvmcli.errors import InputError
               show_default=True,
               help="pair: time one pair; batch: pairs/s of the local engine in one process and in "
                    "--workers processes; ray: the same and 1 and 2 Ray actors; detect: the detector "
-                   "on a 640x480 query.")  # fmt: skip
+                   "on a 640x480 query, from nothing and with its reference seen before.")  # fmt: skip
 @click.option("--pairs", "n_pairs", type=click.IntRange(1), default=240, show_default=True,
               help="--engine batch or ray: pairs to run (the pairs file's lines, cycled).")  # fmt: skip
 @click.option("--pairs-file", "pairs_files", multiple=True, type=click.Path(path_type=Path, dir_okay=False),
@@ -146,6 +146,9 @@ def bench(
                 det.clear_cache()  # time the reference's features too, as a single estimate pays them
             det(big, prompt=row.prompt, reference=ref, reference_box=r_box)
 
+        def known_reference():  # a query of a batch whose reference an earlier pair has seen
+            det(big, prompt=row.prompt, reference=ref, reference_box=r_box)
+
         label = f"{name} detector, 640x480 query (the {example} example upscaled), reference box given"
         full = None
     elif model_config is not None:
@@ -198,6 +201,9 @@ def bench(
     if full is not None:
         tot = timed(full)
         res.update(total_ms_median=statistics.median(tot), total_ms_min=min(tot))
+    if engine == "detect":
+        known = timed(known_reference)
+        res.update(known_reference_ms_median=statistics.median(known), known_reference_ms_min=min(known))
     if as_json:
         click.echo(json.dumps(res, indent=2))
         return
