@@ -55,10 +55,9 @@ def profile_pair(est: Estimator, spec) -> dict:
         n_kp = (len(f0), len(f1))
         f0, f1 = f0.strongest(m.match_keypoints[i]), f1.strongest(m.match_keypoints[i])
         checked, ms[f"{tag}_precheck"] = clock(m.mutual_check, i, f0, f1)
-        skipped.append(checked is not None and checked[1] == "skip")
-        if checked is not None and checked[1] == "easy":  # an easy pair: the matcher sees fewer points
-            k = m.precheck[i].easy_keypoints
-            f0, f1 = f0.strongest(k), f1.strongest(k)
+        verdict = None if checked is None else checked[1]
+        skipped.append(verdict == "skip")
+        f0, f1 = m.matcher_points(i, f0, f1, verdict)  # an easy pair: the matcher sees fewer points
         # The matcher and solver are timed on every pair; the default skips them where the check says.
         mm, ms[f"{tag}_match"] = clock(mt, f0, f1)
         p0, p1 = f0.keypoints[mm.idx0], f1.keypoints[mm.idx1]

@@ -305,6 +305,14 @@ class FeatureMatching:
         mnn = self._mutual[i](f0, f1)
         return mnn, check.verdict(len(mnn))
 
+    def matcher_points(self, i: int, f0, f1, verdict: str | None):
+        """The features stage ``i``'s matcher sees after its check's ``verdict``: the
+        ``easy_keypoints`` best of each crop on an easy pair, else ``f0, f1`` as given."""
+        if verdict == "easy":
+            k = self.precheck[i].easy_keypoints
+            return f0.strongest(k), f1.strongest(k)
+        return f0, f1
+
     def _stage(self, i: int, ref_crop, query_crop, K_ref, K_query):
         extractor, matcher = self.stage(i)
         f0, f1 = self._extract(extractor, ref_crop), self._extract(extractor, query_crop)
@@ -316,9 +324,7 @@ class FeatureMatching:
             mnn = checked[0]
             pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
             return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts
-        if checked is not None and checked[1] == "easy":
-            k = self.precheck[i].easy_keypoints
-            f0, f1 = f0.strongest(k), f1.strongest(k)
+        f0, f1 = self.matcher_points(i, f0, f1, None if checked is None else checked[1])
         m = matcher(f0, f1)
         sol = None
         p0, p1 = f0.keypoints[m.idx0], f1.keypoints[m.idx1]
