@@ -33,6 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dvmcli.detect.base import DETECTORS, Detection
+from dvmcli.detect.keymatch import box_descriptors, fuse_matches, match_counts
 from dvmcli.detect.maps import (
     IN_CHANNELS,
     STRIDE,
@@ -106,6 +107,10 @@ class LiteConfig:
     # re-ranking found no more than the best 1 alone.
     second_stage: int = 7
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
+    # The last look (dvmcli.detect.keymatch): the best this many candidates after the second stage are
+    # re-ranked by their keypoint matches to the reference box (0: off; it needs a reference). 10, the
+    # candidates reported: the target was among them in 0.617 of the temple composites, first in 0.367.
+    match_check: int = 10
     target_proposals: int = 6  # the target head's best peaks added as proposals (0: none; needs a reference)
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is
     # used too unless a proposal's appearance cosine beats the whole query's by this much (None: never).
@@ -132,6 +137,8 @@ class LiteConfig:
             raise ValueError(f"working_size must be at least 64, got {self.working_size}")
         if self.max_working_size is not None and self.max_working_size < 64:
             raise ValueError(f"max_working_size must be at least 64 or None, got {self.max_working_size}")
+        if self.match_check < 0:
+            raise ValueError(f"match_check must be >= 0, got {self.match_check}")
         if self.second_stage < 0 or self.second_stage_passes < 1:
             raise ValueError(
                 f"second_stage must be >= 0 and second_stage_passes >= 1, got {self.second_stage}, "
@@ -299,6 +306,8 @@ class _RefScale:
 @dataclass
 class _Reference:
     scales: list[_RefScale] = field(default_factory=list)
+    box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # the reference box, image px
+    keypoints: torch.Tensor | None = None  # (N, 64) keymatch descriptors of the box, made when first needed
 
     @property
     def cells(self) -> torch.Tensor:
@@ -409,7 +418,7 @@ class LiteDetector:
         if self._ref_cache is not None and self._ref_cache[0] == key:
             return self._ref_cache[1]
         scale = 1.15
-        ref = _Reference()
+        ref = _Reference(box=xyxy)
         crops = [crop_square(image, xyxy, s, scale)[0] for s in REF_SIZES]
         for s, crop in zip(REF_SIZES, crops, strict=True):
             x = to_tensor(crop)
@@ -668,6 +677,22 @@ class LiteDetector:
         p[top] = fuse(self.fusion, p[top], p_on, sim)
         return boxes, p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
 
+    def match_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
+                    p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The best ``LiteConfig.match_check`` candidates re-scored by their keypoint matches to the
+        reference (:mod:`dvmcli.detect.keymatch`). Returns the probabilities ``(N,)`` with those
+        fused and the new order: the re-scored ones first, then the rest as before."""
+        k = min(self.config.match_check, len(order))
+        if not k:
+            return p, order
+        ref = self.reference_features(reference, reference_box)
+        if ref.keypoints is None:
+            ref.keypoints = box_descriptors(self.extractor, reference, np.asarray([ref.box]))[0]
+        top = order[:k]
+        p = p.copy()
+        p[top] = fuse_matches(p[top], match_counts(self.extractor, ref.keypoints, image, boxes[top]))
+        return p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
+
     def _colour_proposals(self, work, out, like, boxes, obj):
         n, _, stats, _ = cv2.connectedComponentsWithStats((like > 0.5).astype(np.uint8), connectivity=8)
         heat = torch.sigmoid(out[0]).numpy()
@@ -734,6 +759,7 @@ class LiteDetector:
                 return Detection(full, float(p[best]), float(whole[k]), "full-image", props, tuple(warnings))
         if reference is not None and ranking != "prompt":
             boxes, p, order = self.second_stage(image, reference, reference_box, boxes, p, order)
+            p, order = self.match_stage(image, reference, reference_box, boxes, p, order)
             best = order[0]
         props = ranked()
         self.last_proposals = list(props)

@@ -123,6 +123,20 @@ class XFeatExtractor:
             out = self.model.detectAndCompute(x)[0]
         return _features(out["keypoints"], out["descriptors"], out["scores"], image, self.name)
 
+    @torch.inference_mode()
+    def batch(self, images: np.ndarray, max_keypoints: int | None = None) -> list[Features]:
+        """Features of ``(B, H, W, 3)`` uint8 RGB images of one size in one forward, each with its
+        best ``max_keypoints`` (default: the extractor's budget)."""
+        if not (isinstance(images, np.ndarray) and images.ndim == 4 and len(images)):
+            got = getattr(images, "shape", type(images).__name__)
+            raise InputError(f"xfeat batch: expected (B, H, W, 3) images, got {got}")
+        _check_image(images[0])
+        x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
+        x = x.contiguous(memory_format=torch.channels_last)
+        with autocast(self.dtype):
+            outs = self.model.detectAndCompute(x, top_k=int(max_keypoints or self.max_keypoints))
+        return [_features(o["keypoints"], o["descriptors"], o["scores"], images[0], self.name) for o in outs]
+
     def maps(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw network maps of a batch, for heads trained on top of XFeat.
 

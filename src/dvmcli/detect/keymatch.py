@@ -1,0 +1,138 @@
+"""The lite detector's last look: which candidate shares the reference's keypoints.
+
+The first two stages identify the object by what it looks like overall (averaged
+XFeat cells, learned embeddings of a small crop, colour), and on real-looking
+scenes they confuse it with things of its colour and size: on the temple
+composites the right box was among the ten reported in 0.617 of the queries but
+first in 0.367. Local features see the object's own details. So the best
+candidates and the reference box are each cut out square (:data:`MATCH_CONTEXT`
+times the longer side) at :data:`MATCH_SIZE` px, the XFeat network the detector
+already holds gives each crop its best :data:`MATCH_KEYPOINTS` keypoints (all
+crops in one batch), and the mutual nearest neighbours at a cosine of at least
+:data:`MATCH_SIMILARITY` between the reference's descriptors and a candidate's
+are counted. The count joins the candidate's score in a logistic fusion
+(:data:`MATCH_FUSION`), which re-ranks them.
+
+Frames: boxes ``(x0, y0, x1, y1)`` in pixels of the image given, origin at the
+top-left corner of the top-left pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dvmcli.crop import crop_square
+from dvmcli.eval.metrics import box_iou
+
+__all__ = [
+    "MATCH_CONTEXT",
+    "MATCH_FUSION",
+    "MATCH_KEYPOINTS",
+    "MATCH_SIMILARITY",
+    "MATCH_SIZE",
+    "MatchFusion",
+    "box_descriptors",
+    "fuse_matches",
+    "match_counts",
+    "mutual_count",
+]
+
+# Crop side, context and keypoints per crop, chosen on the temple composites and the tabletop
+# scenes (docs/results.md, "Keypoint matches to the reference"): 192 px found fewer targets; 320 px,
+# a context of 1.0 and 512 keypoints no more than these.
+MATCH_SIZE = 256  # px
+MATCH_CONTEXT = 1.25  # crop side / the box's longer side: a rim of background, as the reference has
+MATCH_KEYPOINTS = 256
+MATCH_SIMILARITY = 0.8  # cosine floor of a mutual nearest neighbour (0.7 and 0.85 ranked no better)
+# A candidate overlapping an earlier one more than this shares its count instead of a crop of its own
+# (the ten reported candidates hold near-copies: a proposal and its refined box).
+DUPLICATE_IOU = 0.9
+
+
+@dataclass(frozen=True)
+class MatchFusion:
+    """How a candidate's keypoint matches raise its score: ``sigmoid(logit(score) + weight *
+    max(0, matches - median_factor * median) / 10)``, the median over the candidates checked.
+
+    Only matches well beyond the other candidates' count: a candidate that matches the reference
+    clearly more than the rest of the scene. On our synth scenes a third of the distractors wear a
+    target's very texture, so many candidates match it alike and the median absorbs them; a plain
+    weight on the count (or its log) there cost the studio scenes 0.03-0.08 of their hit rate for
+    at most two more composites in 60 (docs/results.md, "Keypoint matches to the reference").
+    """
+
+    weight: float = 1.5  # logit per 10 matches beyond the threshold
+    median_factor: float = 2.0  # matches up to this times the candidates' median count raise nothing
+
+
+MATCH_FUSION = MatchFusion()
+
+
+def box_descriptors(
+    extractor,
+    image: np.ndarray,
+    boxes: np.ndarray,
+    size: int = MATCH_SIZE,
+    context: float = MATCH_CONTEXT,
+    keypoints: int = MATCH_KEYPOINTS,
+) -> list[torch.Tensor]:
+    """XFeat descriptors of each box's square crop: ``(N_i, 64)`` unit rows per box of ``boxes`` ``(B, 4)``.
+
+    ``extractor`` is an :class:`dvmcli.features.extractors.XFeatExtractor`; the crops run as one batch.
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if not len(boxes):
+        return []
+    crops = np.stack([crop_square(image, b, size, context)[0] for b in boxes])
+    return [f.descriptors for f in extractor.batch(crops, keypoints)]
+
+
+def mutual_count(d0: torch.Tensor, d1: torch.Tensor, min_similarity: float = MATCH_SIMILARITY) -> int:
+    """Mutual nearest neighbours between unit descriptors ``(N0, D)`` and ``(N1, D)`` at cosine
+    at least ``min_similarity``."""
+    if not len(d0) or not len(d1):
+        return 0
+    sim = d0.float() @ d1.float().T
+    best01, best10 = sim.argmax(1), sim.argmax(0)
+    rows = torch.arange(len(d0))
+    keep = (best10[best01] == rows) & (sim[rows, best01] >= min_similarity)
+    return int(keep.sum())
+
+
+def match_counts(
+    extractor,
+    reference_descriptors: torch.Tensor,
+    image: np.ndarray,
+    boxes: np.ndarray,
+    duplicate_iou: float = DUPLICATE_IOU,
+) -> np.ndarray:
+    """Mutual matches ``(B,)`` between the reference's descriptors and each box of ``boxes``
+    ``(B, 4)`` (a box overlapping an earlier one more than ``duplicate_iou`` takes its count)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    own: list[int] = []  # indices of the boxes cropped
+    same = np.arange(len(boxes))
+    for i in range(len(boxes)):
+        for j in own:
+            if box_iou(boxes[i], boxes[j]) > duplicate_iou:
+                same[i] = j
+                break
+        else:
+            own.append(i)
+    desc = box_descriptors(extractor, image, boxes[own])
+    counts = dict(zip(own, (mutual_count(reference_descriptors, d) for d in desc), strict=True))
+    return np.array([counts[int(j)] for j in same], np.int64)
+
+
+def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = MATCH_FUSION) -> np.ndarray:
+    """:class:`MatchFusion`'s probability ``(N,)`` from the candidates' scores ``(N,)`` in [0, 1]
+    and match counts ``(N,)``."""
+    p = np.clip(np.asarray(score, np.float64), 1e-6, 1 - 1e-6)
+    n = np.asarray(matches, np.float64)
+    if not len(n):
+        return p
+    excess = np.maximum(0.0, n - fusion.median_factor * float(np.median(n))) / 10.0
+    z = np.log(p) - np.log1p(-p) + fusion.weight * excess
+    return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))

@@ -1,0 +1,108 @@
+"""The lite detector's keypoint check: mutual matches to the reference, the fusion, the batched XFeat."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dvmcli.detect.keymatch import (
+    MATCH_FUSION,
+    MatchFusion,
+    fuse_matches,
+    match_counts,
+    mutual_count,
+)
+from dvmcli.detect.lite import LiteConfig, LiteDetector
+from dvmcli.errors import InputError
+from dvmcli.features import get_extractor
+from tests.test_features import needs_wheels, textured
+
+
+def test_mutual_count_by_hand():
+    d0 = torch.eye(4)[:3]  # three unit rows
+    d1 = torch.eye(4)[[2, 0, 1, 3]]  # the same rows permuted, plus one nobody matches
+    assert mutual_count(d0, d1) == 3
+    tilted = d1.clone()
+    # cos 0.70 to row 2
+    tilted[0] = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 0.7, 0.714]), dim=0)
+    assert mutual_count(d0, tilted) == 2  # below the 0.8 floor
+    assert mutual_count(d0, tilted, min_similarity=0.6) == 3
+    assert mutual_count(d0, torch.zeros(0, 4)) == 0
+
+
+def test_fusion_raises_only_a_clear_winner():
+    p = np.array([0.6, 0.4, 0.5, 0.3])
+    alike = fuse_matches(p, np.array([20, 22, 18, 21]))
+    np.testing.assert_allclose(alike, p, atol=1e-9)  # none matches beyond twice the median
+    clear = fuse_matches(p, np.array([10, 60, 12, 9]))
+    np.testing.assert_allclose(clear[[0, 2, 3]], p[[0, 2, 3]], atol=1e-9)
+    # 60 - 2 * 11 = 38 matches beyond: 1.5 * 3.8 logits on top of logit(0.4)
+    z = np.log(0.4 / 0.6) + MATCH_FUSION.weight * 3.8
+    assert clear[1] == pytest.approx(1 / (1 + np.exp(-z)))
+    assert np.argmax(clear) == 1
+    more = fuse_matches(p, np.array([10, 80, 12, 9]))
+    assert more[1] > clear[1]
+    off = fuse_matches(p, np.array([10, 60, 12, 9]), MatchFusion(weight=0.0))
+    np.testing.assert_allclose(off, p, atol=1e-9)
+    assert fuse_matches(np.zeros(0), np.zeros(0)).shape == (0,)
+
+
+@needs_wheels
+def test_xfeats_batch_gives_each_images_own_features():
+    ex = get_extractor("xfeat", max_keypoints=128)
+    crops = np.stack([textured(128, seed=s) for s in range(3)])
+    batch = ex.batch(crops, 64)
+    assert len(batch) == 3
+    for crop, f in zip(crops, batch, strict=True):
+        one = ex(crop).strongest(64)
+        assert len(f) == 64
+        np.testing.assert_allclose(np.sort(f.keypoints, axis=0), np.sort(one.keypoints, axis=0), atol=1e-4)
+    with pytest.raises(InputError, match="expected"):
+        ex.batch(crops[0])
+    with pytest.raises(InputError, match="smaller than 16"):
+        ex.batch(np.zeros((2, 8, 8, 3), np.uint8))
+
+
+def _scene(rng):
+    """A 320x240 canvas of one texture with a 64 px patch of another at (200, 100): the object."""
+    canvas = textured(320, seed=11)[:240].copy()
+    obj = textured(64, seed=5)
+    canvas[100:164, 200:264] = obj
+    return canvas, obj, (200.0, 100.0, 264.0, 164.0)
+
+
+@needs_wheels
+def test_the_reference_matches_its_own_box_and_a_near_copy_shares_the_count(rng):
+    ex = get_extractor("xfeat")
+    image, obj, box = _scene(rng)
+    ref = np.zeros((128, 128, 3), np.uint8)
+    ref[32:96, 32:96] = obj
+    from dvmcli.detect.keymatch import box_descriptors
+
+    ref_desc = box_descriptors(ex, ref, np.array([[32.0, 32.0, 96.0, 96.0]]))[0]
+    boxes = np.array([[20, 20, 84, 84], box, [201, 100, 265, 164], [100, 150, 164, 214]], float)
+    n = match_counts(ex, ref_desc, image, boxes)
+    assert n[1] > 3 * max(n[0], n[3]), n
+    assert n[2] == n[1]  # IoU 0.97 with box 1: its count, not a crop of its own
+
+
+@needs_wheels
+def test_the_detectors_last_look_puts_the_matching_box_first(rng):
+    image, obj, box = _scene(rng)
+    ref = np.zeros((128, 128, 3), np.uint8)
+    ref[32:96, 32:96] = obj
+    det = LiteDetector()
+    boxes = np.array([[20, 20, 84, 84], box, [100, 150, 164, 214]], float)
+    p, order = np.array([0.6, 0.3, 0.5]), np.array([0, 2, 1])
+    p2, order2 = det.match_stage(image, ref, (32, 32, 96, 96), boxes, p, order)
+    assert order2[0] == 1 and p2[1] > 0.6
+    np.testing.assert_allclose(p2[[0, 2]], p[[0, 2]], atol=1e-9)  # the others match no more than the median
+    off = LiteDetector(match_check=0)
+    p3, order3 = off.match_stage(image, ref, (32, 32, 96, 96), boxes, p, order)
+    assert order3.tolist() == order.tolist() and p3.tolist() == p.tolist()
+
+
+def test_match_check_is_validated():
+    with pytest.raises(ValueError, match="match_check must be >= 0"):
+        LiteConfig(match_check=-1)
