@@ -400,6 +400,11 @@ def test_estimate_without_a_box_detects_and_reports_both_scores(tmp_path):
             ["--second-stage", "2", "--detector", "foundation"],
             "not apply to the 'foundation' detector (only to: lite)",
         ),
+        (["--match-check", "-1"], "Invalid value for '--match-check'"),
+        (
+            ["--match-check", "3", "--detector", "full-image"],
+            "not apply to the 'full-image' detector (only to: lite)",
+        ),
         (["--detector-weights", "missing.safetensors"], "not found"),
         (["--detector-weights", "dvmnet-lite-wip"], "not lite-detector weights"),
     ],

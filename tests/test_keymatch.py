@@ -106,3 +106,24 @@ def test_the_detectors_last_look_puts_the_matching_box_first(rng):
 def test_match_check_is_validated():
     with pytest.raises(ValueError, match="match_check must be >= 0"):
         LiteConfig(match_check=-1)
+
+
+@needs_wheels
+def test_match_check_reaches_the_detector_from_the_cli(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from dvmcli.api import Estimator
+    from dvmcli.cli import cli
+    from tests.conftest import EXAMPLES
+
+    est = Estimator.from_pretrained(detector_match_check=0)
+    assert est._detectors["lite"].config.match_check == 0
+    duck = EXAMPLES / "duck"
+    for extra in ([], ["--match-check", "0"]):
+        out = tmp_path / f"r{len(extra)}.json"
+        args = ["estimate", str(duck / "ref.png"), str(duck / "query.png"), "-o", str(out), *extra]
+        r = CliRunner().invoke(cli, args)
+        assert r.exit_code == 0, r.output
+        assert json.loads(out.read_text())["bbox"]["source"] in ("detector", "full-image")

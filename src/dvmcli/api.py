@@ -132,11 +132,12 @@ class _Pair:
 
 # Which detector takes which option, and the flag that sets it (an option a detector ignores is an error).
 DETECTOR_OPTIONS = {
-    "lite": frozenset({"ranking", "weights", "second_stage"}),
+    "lite": frozenset({"ranking", "weights", "second_stage", "match_check"}),
     "foundation": frozenset({"ranking", "proposals", "ranker"}),
 }
 OPTION_FLAGS = {"ranking": "--ranking", "weights": "--detector-weights", "proposals": "--proposal-model",
-                "ranker": "--ranker-model", "second_stage": "--second-stage"}  # fmt: skip
+                "ranker": "--ranker-model", "second_stage": "--second-stage",
+                "match_check": "--match-check"}  # fmt: skip
 
 
 class Estimator:
@@ -186,7 +187,8 @@ class Estimator:
             c = self.config
             given = {"ranking": c.detector_ranking, "weights": c.detector_weights,
                      "proposals": c.proposal_model, "ranker": c.ranker_model,
-                     "second_stage": c.detector_second_stage}  # fmt: skip
+                     "second_stage": c.detector_second_stage,
+                     "match_check": c.detector_match_check}  # fmt: skip
             given = {k: v for k, v in given.items() if v is not None}
             if name != (c.detector or c.default_detector):
                 given = {}  # the options belong to the detector the user chose

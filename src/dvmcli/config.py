@@ -27,6 +27,9 @@ class EstimatorConfig:
     # lite detector: how many of its best proposals the second stage refines and re-ranks (0: off);
     # None: its default (dvmcli.detect.lite.LiteConfig.second_stage)
     detector_second_stage: int | None = None
+    # lite detector: how many of its best candidates its keypoint check re-ranks (0: off);
+    # None: its default (dvmcli.detect.lite.LiteConfig.match_check)
+    detector_match_check: int | None = None
     proposal_model: str | None = None  # foundation detector: local OWLv2 / GroundingDINO folder
     ranker_model: str | None = None  # foundation detector: local DINOv2 folder or facebookresearch file
     # "never": a reference without a box is an object-centred crop (the contract's default);

@@ -55,6 +55,12 @@ def estimation_options(f):
             help="Lite detector: its best proposals that the second stage refines on a zoomed crop, "
             "verifies and re-ranks (default 7; 0: off).",
         ),
+        _meta_option(
+            "--match-check",
+            type=click.IntRange(0),
+            help="Lite detector: its best candidates re-ranked by keypoint matches to the reference box "
+            "(default 10; 0: off, about 100 ms faster a query).",
+        ),
         click.option(
             "--detect-ref",
             is_flag=True,
@@ -122,7 +128,7 @@ def _estimator(weights, detector, rotation, device, no_timings=False, features=N
         features=features, fallback=meta.get("dvm.fallback"), precision=meta.get("dvm.precision"),
         detector_ranking=meta.get("dvm.ranking"),
         detector_weights=meta.get("dvm.detector_weights"), proposal_model=meta.get("dvm.proposal_model"),
-        detector_second_stage=meta.get("dvm.second_stage"),
+        detector_second_stage=meta.get("dvm.second_stage"), detector_match_check=meta.get("dvm.match_check"),
         ranker_model=meta.get("dvm.ranker_model"),
         ref_detection="auto" if meta.get("dvm.detect_ref") else "never",
     )  # fmt: skip
