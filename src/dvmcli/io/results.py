@@ -59,10 +59,21 @@ def validate_result(obj: dict) -> None:
         if missing:
             raise ValueError(f"result lacks keys {missing}") from None
         return
-    try:
-        jsonschema.validate(obj, result_schema())
-    except jsonschema.ValidationError as exc:
-        raise ValueError(f"result does not match the schema: {exc.message}") from None
+    error = jsonschema.exceptions.best_match(_validator().iter_errors(obj))
+    if error is not None:
+        raise ValueError(f"result does not match the schema: {error.message}")
+
+
+@cache
+def _validator():
+    """The schema's validator, built once: ``jsonschema.validate`` checks the schema itself and
+    builds a validator on every call (about 0.1 s a result, a tenth of a batch's time a pair)."""
+    import jsonschema
+
+    schema = result_schema()
+    cls = jsonschema.validators.validator_for(schema)
+    cls.check_schema(schema)
+    return cls(schema)
 
 
 def dumps(obj: Any) -> str:
