@@ -85,6 +85,9 @@ def test_the_reference_matches_its_own_box_and_a_near_copy_shares_the_count(rng)
     n = match_counts(ex, ref_desc, image, boxes)
     assert n[1] > 3 * max(n[0], n[3]), n
     assert n[2] == n[1]  # IoU 0.97 with box 1: its count, not a crop of its own
+    flat = match_counts(ex, ref_desc, image, np.array([[50, 50, 50, 90], box], float))
+    assert flat[0] == 0 and flat[1] == n[1]  # a box without area is no crop
+    assert len(match_counts(ex, ref_desc, image, np.zeros((0, 4)))) == 0
 
 
 @needs_wheels

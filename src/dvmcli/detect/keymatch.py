@@ -110,11 +110,15 @@ def match_counts(
     duplicate_iou: float = DUPLICATE_IOU,
 ) -> np.ndarray:
     """Mutual matches ``(B,)`` between the reference's descriptors and each box of ``boxes``
-    ``(B, 4)`` (a box overlapping an earlier one more than ``duplicate_iou`` takes its count)."""
+    ``(B, 4)`` (a box overlapping an earlier one more than ``duplicate_iou`` takes its count;
+    a box without area, 0)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     own: list[int] = []  # indices of the boxes cropped
     same = np.arange(len(boxes))
+    flat = ~((boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]))
     for i in range(len(boxes)):
+        if flat[i]:
+            continue
         for j in own:
             if box_iou(boxes[i], boxes[j]) > duplicate_iou:
                 same[i] = j
@@ -123,7 +127,7 @@ def match_counts(
             own.append(i)
     desc = box_descriptors(extractor, image, boxes[own])
     counts = dict(zip(own, (mutual_count(reference_descriptors, d) for d in desc), strict=True))
-    return np.array([counts[int(j)] for j in same], np.int64)
+    return np.array([0 if flat[i] else counts[int(j)] for i, j in enumerate(same)], np.int64)
 
 
 def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = MATCH_FUSION) -> np.ndarray:
