@@ -217,3 +217,20 @@ def test_a_killed_ray_worker_loses_and_doubles_nothing(tmp_path, local_ray):
     assert r.exit_code == 0, r.output
     ids = [x["id"] for x in load_results(out)]
     assert sorted(ids) == [f"p{i:02d}" for i in range(18)]  # every id exactly once
+
+
+def test_worker_processes_report_bad_options_and_keep_an_earlier_output(tmp_path):
+    """The workers build the estimator (not the parent): their error is the command's, one line,
+    and the output of an earlier run stays as it was until a first result replaces it."""
+    p = pairs_file(tmp_path, 4)
+    out = tmp_path / "o.jsonl"
+    args = ("batch", "--pairs", p, "-o", out, "--no-timings", "--workers", "2", "--threads", "1")
+    assert run(*args, *FAST).exit_code == 0
+    before = out.read_bytes()
+    assert len(before.splitlines()) == 4
+    bad = run(*args, "--features", "nope")
+    assert bad.exit_code == 2 and "nope" in bad.output and "valid" in bad.output, bad.output
+    assert "Traceback" not in bad.output
+    assert out.read_bytes() == before
+    assert run(*args, *FAST).exit_code == 0
+    assert out.read_bytes() == before  # replaced, not appended to

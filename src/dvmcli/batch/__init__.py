@@ -165,8 +165,10 @@ class ResultsWriter:
         done: set[str],
         overlays: Path | None = None,
         on_fail: Callable[[str, str], None] | None = None,
+        replace: bool = False,
     ) -> None:
         self.fh = fh
+        self.replace = replace  # empty the file before the first record (it held an earlier run's)
         self.written: set[str] = set(done)  # ids on disk, from earlier runs and this one
         self.overlays = overlays
         self.on_fail = on_fail
@@ -181,6 +183,10 @@ class ResultsWriter:
         if pid in self.written and not repeat:
             return False
         self.written.add(pid)
+        if self.replace:
+            self.fh.seek(0)
+            self.fh.truncate()
+            self.replace = False
         append_jsonl(self.fh, rec)
         if rec.get("error") is None:
             self.n_ok += 1

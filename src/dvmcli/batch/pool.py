@@ -27,6 +27,7 @@ __all__ = ["available_cores", "default_workers", "run_processes"]
 MIN_PAIRS_PER_WORKER = 16
 
 _EST = None  # the worker process's estimator
+_INIT_ERROR: Exception | None = None  # why it could not be built: every task raises it
 
 
 def available_cores() -> int:
@@ -59,7 +60,7 @@ def _exit_with_parent(parent: int, every_s: float = 0.5) -> None:
 
 
 def _init_worker(config: dict, threads: int, parent: int) -> None:
-    global _EST
+    global _EST, _INIT_ERROR
     import torch
 
     _exit_with_parent(parent)
@@ -67,10 +68,15 @@ def _init_worker(config: dict, threads: int, parent: int) -> None:
     from dvmcli.api import Estimator
 
     torch.set_num_threads(threads)
-    _EST = Estimator.from_pretrained(config=EstimatorConfig(**config))
+    try:
+        _EST = Estimator.from_pretrained(config=EstimatorConfig(**config))
+    except Exception as exc:  # bad options or weights: the parent reports it as its own error
+        _INIT_ERROR = exc
 
 
 def _work(group: list[Item]) -> list[dict]:
+    if _INIT_ERROR is not None:
+        raise _INIT_ERROR
     return [estimate_item(_EST, pid, spec) for pid, spec in group]
 
 
@@ -88,7 +94,9 @@ def run_processes(
     :func:`~dvmcli.batch.reference_order`.
 
     Raises:
-        InputError: a worker could not start (its first line).
+        ValueError, InputError, WeightsError: what kept the workers from building their
+            estimator from ``config`` (bad options or weights; nothing of theirs is written).
+        InputError: a worker process died.
     """
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool

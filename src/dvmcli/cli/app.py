@@ -119,19 +119,29 @@ def _store_meta(ctx: click.Context, param: click.Parameter, value):
     return value
 
 
-def _estimator(weights, detector, rotation, device, no_timings=False, features=None):
-    from dvmcli.api import Estimator
+def _estimator_config(weights, detector, rotation, device, no_timings=False, features=None):
+    """The :class:`~dvmcli.config.EstimatorConfig` the shared options ask for (nothing built)."""
+    from dataclasses import replace
+
+    from dvmcli.config import EstimatorConfig
 
     meta = click.get_current_context().meta
-    return Estimator.from_pretrained(
-        weights=weights, rotation=rotation, detector=detector, device=device, record_timings=not no_timings,
-        features=features, fallback=meta.get("dvm.fallback"), precision=meta.get("dvm.precision"),
-        detector_ranking=meta.get("dvm.ranking"),
+    return replace(
+        EstimatorConfig(), weights=weights, rotation=rotation, detector=detector, device=device,
+        record_timings=not no_timings, features=features, fallback=meta.get("dvm.fallback"),
+        precision=meta.get("dvm.precision"), detector_ranking=meta.get("dvm.ranking"),
         detector_weights=meta.get("dvm.detector_weights"), proposal_model=meta.get("dvm.proposal_model"),
         detector_second_stage=meta.get("dvm.second_stage"), detector_match_check=meta.get("dvm.match_check"),
         ranker_model=meta.get("dvm.ranker_model"),
         ref_detection="auto" if meta.get("dvm.detect_ref") else "never",
     )  # fmt: skip
+
+
+def _estimator(weights, detector, rotation, device, no_timings=False, features=None):
+    from dvmcli.api import Estimator
+
+    config = _estimator_config(weights, detector, rotation, device, no_timings, features)
+    return Estimator.from_pretrained(config=config)
 
 
 class DvmGroup(click.Group):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from dvmcli.cli.app import _console, _estimator, _progress, cli, estimation_options
+from dvmcli.cli.app import _console, _estimator, _estimator_config, _progress, cli, estimation_options
 from dvmcli.errors import InputError
 
 
@@ -80,24 +80,28 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
         items = list(folder_items(ref, query_dir, common))
     if shard is not None:
         items = shard_items(items, *parse_shard(shard))
-    # Built here for the Ray engine too: bad options fail before any worker starts,
-    # and the workers get this estimator's config.
-    est = _estimator(weights, detector, rotation, device, no_timings, features)
+    config = _estimator_config(weights, detector, rotation, device, no_timings, features)
     done = done_ids(output) if resume else set()
-    if not resume and output.exists():
-        output.unlink()
-    output.parent.mkdir(parents=True, exist_ok=True)
     todo = pending_items(items, done)
-    console = _console()
     if engine == "local":
         from dvmcli.batch.pool import available_cores, default_workers
 
         workers = workers or default_workers(len(todo), device)
         threads = threads or max(1, available_cores() // workers)
-        if workers == 1:
-            import torch
+    # Built here for this process and for the Ray engine: bad options fail before anything is
+    # written. Worker processes build their own instead (a copy here would cost torch's import and
+    # the models, about 2 s, before any worker starts): their first error is this command's, and an
+    # earlier output file is replaced only when the first result arrives.
+    pool = engine == "local" and workers > 1
+    est = None if pool else _estimator(weights, detector, rotation, device, no_timings, features)
+    if engine == "local" and workers == 1:
+        import torch
 
-            torch.set_num_threads(threads)
+        torch.set_num_threads(threads)
+    if not resume and output.exists() and not pool:
+        output.unlink()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    console = _console()
 
     def failed(pid: str, msg: str) -> None:
         console.print(f"[red]failed[/] {pid}: {msg}", highlight=False, markup=True)
@@ -105,12 +109,12 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
     with open(output, "a", encoding="utf-8") as fh, _progress() as progress:
         how = f"{engine}, {workers} processes" if engine == "local" and workers > 1 else engine
         task = progress.add_task(f"pairs ({how})", total=len(todo))
-        writer = ResultsWriter(fh, done, overlays, failed)
+        writer = ResultsWriter(fh, done, overlays, failed, replace=pool and not resume)
         advance = lambda: progress.advance(task)  # noqa: E731
         if engine == "local" and workers > 1:
             from dvmcli.batch.pool import run_processes
 
-            run_processes(est.config, todo, writer, advance, workers=workers, threads_per_worker=threads)
+            run_processes(config, todo, writer, advance, workers=workers, threads_per_worker=threads)
         elif engine == "local":
             run_local(est, todo, writer, advance)
         else:
