@@ -107,11 +107,11 @@ def batch(ref, query_dir, pairs, output, overlays, resume, prompt, K, K_ref, ref
         console.print(f"[red]failed[/] {pid}: {msg}", highlight=False, markup=True)
 
     with open(output, "a", encoding="utf-8") as fh, _progress() as progress:
-        how = f"{engine}, {workers} processes" if engine == "local" and workers > 1 else engine
+        how = f"{engine}, {workers} processes" if pool else engine
         task = progress.add_task(f"pairs ({how})", total=len(todo))
         writer = ResultsWriter(fh, done, overlays, failed, replace=pool and not resume)
         advance = lambda: progress.advance(task)  # noqa: E731
-        if engine == "local" and workers > 1:
+        if pool:
             from dvmcli.batch.pool import run_processes
 
             run_processes(config, todo, writer, advance, workers=workers, threads_per_worker=threads)
