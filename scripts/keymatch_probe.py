@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvmcli.detect.keymatch import MatchFusion, box_descriptors, fuse_matches, match_counts
+from dvmcli.detect.keymatch import MatchFusion, box_features, fuse_matches, match_counts
 from dvmcli.eval.metrics import box_iou
 from dvmcli.features import get_extractor
 from dvmcli.io.images import load_image
@@ -65,9 +65,9 @@ def main() -> None:
             continue
         ref = load_image(r["ref"])
         query = load_image(r["query"])
-        ref_desc = box_descriptors(ex, ref, np.asarray([r["ref_bbox"]["xyxy"]]))[0]
+        ref_feat = box_features(ex, ref, np.asarray([r["ref_bbox"]["xyxy"]]))[0]
         boxes = np.asarray([p["xyxy"] for p in props], np.float64)
-        counts = match_counts(ex, ref_desc, query, boxes)
+        counts = match_counts(ex, ref_feat, query, boxes)
         table.append(
             {
                 "id": r["id"],

@@ -16,19 +16,25 @@ from dvmcli.detect.keymatch import (
 from dvmcli.detect.lite import LiteConfig, LiteDetector
 from dvmcli.errors import InputError
 from dvmcli.features import get_extractor
+from dvmcli.features.base import Features
 from tests.test_features import needs_wheels, textured
 
 
+def _feats(desc: torch.Tensor) -> Features:
+    n = len(desc)
+    return Features(np.zeros((n, 2)), desc, np.ones(n, np.float32), (8, 8), "test")
+
+
 def test_mutual_count_by_hand():
-    d0 = torch.eye(4)[:3]  # three unit rows
+    d0 = _feats(torch.eye(4)[:3])  # three unit rows
     d1 = torch.eye(4)[[2, 0, 1, 3]]  # the same rows permuted, plus one nobody matches
-    assert mutual_count(d0, d1) == 3
+    assert mutual_count(d0, _feats(d1)) == 3
     tilted = d1.clone()
     # cos 0.70 to row 2
     tilted[0] = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 0.7, 0.714]), dim=0)
-    assert mutual_count(d0, tilted) == 2  # below the 0.8 floor
-    assert mutual_count(d0, tilted, min_similarity=0.6) == 3
-    assert mutual_count(d0, torch.zeros(0, 4)) == 0
+    assert mutual_count(d0, _feats(tilted)) == 2  # below the 0.8 floor
+    assert mutual_count(d0, _feats(tilted), min_similarity=0.6) == 3
+    assert mutual_count(d0, _feats(torch.zeros(0, 4))) == 0
 
 
 def test_fusion_raises_only_a_clear_winner():
@@ -78,16 +84,16 @@ def test_the_reference_matches_its_own_box_and_a_near_copy_shares_the_count(rng)
     image, obj, box = _scene(rng)
     ref = np.zeros((128, 128, 3), np.uint8)
     ref[32:96, 32:96] = obj
-    from dvmcli.detect.keymatch import box_descriptors
+    from dvmcli.detect.keymatch import box_features
 
-    ref_desc = box_descriptors(ex, ref, np.array([[32.0, 32.0, 96.0, 96.0]]))[0]
+    ref_feat = box_features(ex, ref, np.array([[32.0, 32.0, 96.0, 96.0]]))[0]
     boxes = np.array([[20, 20, 84, 84], box, [201, 100, 265, 164], [100, 150, 164, 214]], float)
-    n = match_counts(ex, ref_desc, image, boxes)
+    n = match_counts(ex, ref_feat, image, boxes)
     assert n[1] > 3 * max(n[0], n[3]), n
     assert n[2] == n[1]  # IoU 0.97 with box 1: its count, not a crop of its own
-    flat = match_counts(ex, ref_desc, image, np.array([[50, 50, 50, 90], box], float))
+    flat = match_counts(ex, ref_feat, image, np.array([[50, 50, 50, 90], box], float))
     assert flat[0] == 0 and flat[1] == n[1]  # a box without area is no crop
-    assert len(match_counts(ex, ref_desc, image, np.zeros((0, 4)))) == 0
+    assert len(match_counts(ex, ref_feat, image, np.zeros((0, 4)))) == 0
 
 
 @needs_wheels

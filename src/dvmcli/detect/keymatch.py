@@ -22,10 +22,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from dvmcli.crop import crop_square
 from dvmcli.eval.metrics import box_iou
+from dvmcli.features.base import Features
+from dvmcli.features.matchers import MutualNearestNeighbour
 
 __all__ = [
     "MATCH_CONTEXT",
@@ -34,7 +35,7 @@ __all__ = [
     "MATCH_SIMILARITY",
     "MATCH_SIZE",
     "MatchFusion",
-    "box_descriptors",
+    "box_features",
     "fuse_matches",
     "match_counts",
     "mutual_count",
@@ -71,15 +72,15 @@ class MatchFusion:
 MATCH_FUSION = MatchFusion()
 
 
-def box_descriptors(
+def box_features(
     extractor,
     image: np.ndarray,
     boxes: np.ndarray,
     size: int = MATCH_SIZE,
     context: float = MATCH_CONTEXT,
     keypoints: int = MATCH_KEYPOINTS,
-) -> list[torch.Tensor]:
-    """XFeat descriptors of each box's square crop: ``(N_i, 64)`` unit rows per box of ``boxes`` ``(B, 4)``.
+) -> list[Features]:
+    """XFeat features of each box's square crop (crop pixels), one per box of ``boxes`` ``(B, 4)``.
 
     ``extractor`` is an :class:`dvmcli.features.extractors.XFeatExtractor`; the crops run as one batch.
     """
@@ -87,29 +88,23 @@ def box_descriptors(
     if not len(boxes):
         return []
     crops = np.stack([crop_square(image, b, size, context)[0] for b in boxes])
-    return [f.descriptors for f in extractor.batch(crops, keypoints)]
+    return extractor.batch(crops, keypoints)
 
 
-def mutual_count(d0: torch.Tensor, d1: torch.Tensor, min_similarity: float = MATCH_SIMILARITY) -> int:
-    """Mutual nearest neighbours between unit descriptors ``(N0, D)`` and ``(N1, D)`` at cosine
-    at least ``min_similarity``."""
-    if not len(d0) or not len(d1):
-        return 0
-    sim = d0.float() @ d1.float().T
-    best01, best10 = sim.argmax(1), sim.argmax(0)
-    rows = torch.arange(len(d0))
-    keep = (best10[best01] == rows) & (sim[rows, best01] >= min_similarity)
-    return int(keep.sum())
+def mutual_count(f0: Features, f1: Features, min_similarity: float = MATCH_SIMILARITY) -> int:
+    """Mutual nearest neighbours between the unit descriptors of ``f0`` and ``f1`` at cosine at
+    least ``min_similarity`` (the matchers' :class:`MutualNearestNeighbour`, no ratio test)."""
+    return len(MutualNearestNeighbour(ratio=1.0, min_similarity=min_similarity)(f0, f1))
 
 
 def match_counts(
     extractor,
-    reference_descriptors: torch.Tensor,
+    reference: Features,
     image: np.ndarray,
     boxes: np.ndarray,
     duplicate_iou: float = DUPLICATE_IOU,
 ) -> np.ndarray:
-    """Mutual matches ``(B,)`` between the reference's descriptors and each box of ``boxes``
+    """Mutual matches ``(B,)`` between the reference's features and each box of ``boxes``
     ``(B, 4)`` (a box overlapping an earlier one more than ``duplicate_iou`` takes its count;
     a box without area, 0)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
@@ -125,8 +120,8 @@ def match_counts(
                 break
         else:
             own.append(i)
-    desc = box_descriptors(extractor, image, boxes[own])
-    counts = dict(zip(own, (mutual_count(reference_descriptors, d) for d in desc), strict=True))
+    feats = box_features(extractor, image, boxes[own])
+    counts = dict(zip(own, (mutual_count(reference, f) for f in feats), strict=True))
     return np.array([0 if flat[i] else counts[int(j)] for i, j in enumerate(same)], np.int64)
 
 

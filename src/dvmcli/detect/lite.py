@@ -33,7 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dvmcli.detect.base import DETECTORS, Detection
-from dvmcli.detect.keymatch import box_descriptors, fuse_matches, match_counts
+from dvmcli.detect.keymatch import box_features, fuse_matches, match_counts
 from dvmcli.detect.maps import (
     IN_CHANNELS,
     STRIDE,
@@ -52,6 +52,7 @@ from dvmcli.detect.refine import fuse, fusion_uses_similarity, refine, refine_pa
 from dvmcli.detect.verify import verify_parts, verify_similarity
 from dvmcli.errors import WeightsError
 from dvmcli.eval.metrics import box_iou
+from dvmcli.features.base import Features
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -307,7 +308,7 @@ class _RefScale:
 class _Reference:
     scales: list[_RefScale] = field(default_factory=list)
     box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # the reference box, image px
-    keypoints: torch.Tensor | None = None  # (N, 64) keymatch descriptors of the box, made when first needed
+    keypoints: Features | None = None  # the box's features for dvmcli.detect.keymatch, made on first use
 
     @property
     def cells(self) -> torch.Tensor:
@@ -687,7 +688,7 @@ class LiteDetector:
             return p, order
         ref = self.reference_features(reference, reference_box)
         if ref.keypoints is None:
-            ref.keypoints = box_descriptors(self.extractor, reference, np.asarray([ref.box]))[0]
+            ref.keypoints = box_features(self.extractor, reference, np.asarray([ref.box]))[0]
         top = order[:k]
         p = p.copy()
         p[top] = fuse_matches(p[top], match_counts(self.extractor, ref.keypoints, image, boxes[top]))
