@@ -20,9 +20,13 @@ from .conftest import EXAMPLES
 
 
 def _many_pairs(tmp_path, n):
+    """``n`` pairs of the duck example, each with a reference box of its own: one reference group
+    and one uncached reference crop a pair, so results reach the file one by one, not in groups
+    that a cache hit per pair would finish faster than the test polls."""
     ref = EXAMPLES / "duck" / "ref.png"
     q = EXAMPLES / "duck" / "query.png"
-    lines = [json.dumps({"id": f"p{i:03d}", "ref": str(ref), "query": str(q), "bbox": [116, 49, 247, 171]})
+    lines = [json.dumps({"id": f"p{i:03d}", "ref": str(ref), "query": str(q), "bbox": [116, 49, 247, 171],
+                         "ref_bbox": [110 + 0.25 * i, 45, 250, 175]})
              for i in range(n)]  # fmt: skip
     p = tmp_path / "pairs.jsonl"
     p.write_text("\n".join(lines) + "\n")
