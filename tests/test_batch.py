@@ -131,6 +131,51 @@ def test_pairs_that_share_a_reference_are_brought_together_and_grouped():
     assert [it for g in kept for it in g] == items and [pid for pid, _ in kept[0]] == ["p0"]
 
 
+def test_full_size_pairs_are_those_whose_objects_both_reach_the_full_crop(tmp_path):
+    from PIL import Image
+
+    from dvmcli.batch import full_size_pair
+    from dvmcli.sizes import DEFAULT_INPUT_SIZE, working_size
+
+    big = tmp_path / "big.png"
+    Image.new("RGB", (640, 200)).save(big)
+    # the smallest longer side whose square (x 1.15) still gets the full crop, by the crop rule itself
+    edge = next(s for s in range(1, 400) if working_size(s * 1.15, DEFAULT_INPUT_SIZE) == DEFAULT_INPUT_SIZE)
+    assert working_size((edge - 1) * 1.15, DEFAULT_INPUT_SIZE) < DEFAULT_INPUT_SIZE
+
+    def spec(q, r=None, ref=big):
+        return {"ref": str(ref), "query": "q.png", "bbox": q, "ref_bbox": r}
+
+    assert full_size_pair(spec([0, 0, edge, 10], [5, 5, 5 + edge, 20]))
+    assert not full_size_pair(spec([0, 0, edge - 1, 10], [0, 0, 300, 300]))  # the query too small
+    assert not full_size_pair(spec([0, 0, 300, 300], [0, 0, 10, edge - 1]))  # the reference too small
+    assert full_size_pair(spec([0, 0, 300, 300]))  # no reference box: its whole image (640 px)
+    assert not full_size_pair(spec([0, 0, 300, 300], ref=tmp_path / "gone.png"))  # unreadable: weighs nothing
+    assert not full_size_pair(spec(None, [0, 0, 300, 300]))  # the detector's box is not known yet
+    assert not full_size_pair(InputError("unreadable"))
+    assert not full_size_pair(spec([0, 0, 300, 300], [0, 0, 300]))  # a malformed box (the worker reports it)
+    assert full_size_pair(spec([0, 0, 100, 100], [0, 0, 100, 100]), crop_scale=2.0)  # the caller's crop scale
+
+
+def test_groups_of_full_size_pairs_run_first_and_originals_before_duplicates():
+    from dvmcli.batch import plan_groups
+
+    def item(i, ref, side):
+        return f"p{i}", {"ref": ref, "query": f"q{i}.png", "bbox": [0, 0, side, side],
+                         "ref_bbox": [0, 0, 400, 400], "K_ref": None}  # fmt: skip
+
+    items = [item(0, "a.png", 20), item(1, "b.png", 300), item(2, "a.png", 30), ("bad", InputError("x")),
+             item(3, "c.png", 300), item(4, "c.png", 300), item(5, "d.png", 40)]  # fmt: skip
+    items.append(("p0", DuplicateId("p0", items[0][1])))
+    groups = plan_groups(items)
+    # c (two full-size pairs), then b (one), then the rest in reference order; the duplicate of
+    # p0 after p0, and nothing lost or repeated
+    ids = [[pid for pid, _ in g] for g in groups]
+    assert ids == [["p3", "p4"], ["p1"], ["p0", "p2"], ["bad"], ["p5"], ["p0"]]
+    assert sorted(map(str, (it for g in groups for it in g))) == sorted(map(str, items))
+    assert plan_groups([]) == []
+
+
 def test_benchmark_items_are_ordered_by_reference_within_each_pass(tmp_path):
     from dvmcli.batch import example_items
 
@@ -172,9 +217,10 @@ def test_ray_engine_output_equals_the_local_engine(tmp_path, local_ray):
     assert r1.exit_code == r2.exit_code == 1  # the broken and duplicate lines
     assert local.read_bytes() == remote.read_bytes()
     ids = [x["id"] for x in load_results(remote)]
-    # the pairs of one reference together; the broken line where it was among them, and a
-    # duplicate line keeps its error record
-    assert ids == ["p00", "p03", "line-2", "p01", "p04", "p02", "p05", "p00"]
+    # the pairs of one reference together (all six are full-size pairs, so every group weighs
+    # two); the broken line, which weighs nothing, after them, and a duplicate line keeps its
+    # error record, after the first
+    assert ids == ["p00", "p03", "p01", "p04", "p02", "p05", "line-2", "p00"]
 
 
 def _worker_pid() -> int | None:

@@ -11,6 +11,7 @@ rest without loss or repetition.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import re
@@ -20,7 +21,9 @@ from typing import IO, Any
 
 import numpy as np
 
+from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
+from dvmcli.sizes import DEFAULT_INPUT_SIZE, working_size
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -35,6 +38,7 @@ __all__ = [
     "pairs_items",
     "parse_shard",
     "pending_items",
+    "plan_groups",
     "reference_order",
     "run_local",
     "safe_name",
@@ -260,13 +264,66 @@ def group_by_reference(
     return groups
 
 
+def _longer_side(box) -> float | None:
+    try:
+        x0, y0, x1, y1 = (float(v) for v in box)
+    except (TypeError, ValueError):
+        return None
+    return max(x1 - x0, y1 - y0)
+
+
+@functools.lru_cache(maxsize=1024)
+def _image_side(path: str) -> float:
+    """The longer side of an image from its header alone, px (0: unreadable)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return float(max(im.size))
+    except Exception:  # a bad file is the worker's error to report; here it only weighs nothing
+        return 0.0
+
+
+def full_size_pair(spec: dict | InputError, crop_scale: float = EstimatorConfig.crop_scale) -> bool:
+    """Whether both of a pair's objects are large enough for full-size crops of the default
+    rotation stage (:func:`dvmcli.sizes.working_size` at its input size): the only pairs its
+    cascade's second extractor may run on, each several times the cost of another pair.
+
+    The query needs its box (a detected box's size is not known in advance); a reference
+    without one is its whole image.
+    """
+    if not isinstance(spec, dict) or spec.get("bbox") is None:
+        return False
+    q = _longer_side(spec["bbox"])
+    r = _longer_side(spec["ref_bbox"]) if spec.get("ref_bbox") is not None else _image_side(str(spec["ref"]))
+    if not q or not r:
+        return False
+    return working_size(min(q, r) * crop_scale, DEFAULT_INPUT_SIZE) >= DEFAULT_INPUT_SIZE
+
+
+def plan_groups(items: list[Item], crop_scale: float = EstimatorConfig.crop_scale) -> list[list[Item]]:
+    """:func:`group_by_reference`'s groups, those with the most :func:`full_size_pair` pairs
+    first (ties in reference order): the order in which the engines run and write them.
+
+    Why: a batch ends when its slowest worker does. Started last, the group of a few costly
+    pairs runs on one core while the others idle; started first, the cheap groups fill in
+    around it. Duplicates and unreadable lines weigh nothing, so they come after the first
+    line of their id.
+    """
+    groups = group_by_reference(items)
+    weight = [sum(full_size_pair(spec, crop_scale) for _, spec in g) for g in groups]
+    return [groups[i] for i in sorted(range(len(groups)), key=lambda i: -weight[i])]
+
+
 def run_local(
     est, items: Iterable[Item], writer: ResultsWriter, advance: Callable[[], None], reorder: bool = True
 ) -> None:
-    """Estimate the items one after the other in this process, in :func:`reference_order`
+    """Estimate the items one after the other in this process, in :func:`plan_groups` order
     (``reorder=False``: as given)."""
     items = list(items)
-    for pid, spec in reference_order(items) if reorder else items:
+    if reorder:
+        items = [it for g in plan_groups(items, est.config.crop_scale) for it in g]
+    for pid, spec in items:
         writer.write(estimate_item(est, pid, spec), repeat=isinstance(spec, DuplicateId))
         advance()
 
@@ -305,14 +362,14 @@ def example_items(n: int, pairs: Path | None = None) -> list[Item]:
     """``n`` pairs cycling over the lines of ``pairs`` (default: the bundled examples, with
     their ground-truth boxes), for benchmarks; ids get a running number so none repeats.
 
-    Each pass over the file is in :func:`reference_order` on its own, so that engines given
+    Each pass over the file is in :func:`plan_groups` order on its own, so that engines given
     these items with ``reorder=False`` extract a reference once per pass, as a real run of
     the file would, but never find a pair's query in the feature cache from its earlier
-    copy (which :func:`reference_order` of the whole list would bring next to it).
+    copy (which reordering the whole list would bring next to it).
     """
     pairs = Path(pairs) if pairs is not None else EXAMPLES / "pairs.jsonl"
     good = [(pid, spec) for pid, spec in pairs_items(pairs) if not isinstance(spec, InputError)]
-    good = reference_order(good)
+    good = [it for g in plan_groups(good) for it in g]
     if not good:
         raise InputError(f"no readable pairs in {pairs}")
     return [(f"{good[i % len(good)][0]}-{i:05d}", good[i % len(good)][1]) for i in range(n)]

@@ -16,7 +16,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference, plan_groups
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -61,9 +61,15 @@ def _exit_with_parent(parent: int, every_s: float = 0.5) -> None:
 
 def _init_worker(config: dict, threads: int, parent: int) -> None:
     global _EST, _INIT_ERROR
+    import atexit
+
     import torch
 
     _exit_with_parent(parent)
+    # A worker's results are all back in the parent when it is told to stop, and tearing
+    # down an interpreter that holds torch and the models took ~0.5 s of every batch's end;
+    # the last atexit handler registered runs first and skips that.
+    atexit.register(os._exit, 0)
 
     from dvmcli.api import Estimator
 
@@ -91,7 +97,7 @@ def run_processes(
     reorder: bool = True,
 ) -> None:
     """Estimate ``items`` in ``workers`` processes; results reach ``writer`` in
-    :func:`~dvmcli.batch.reference_order`.
+    :func:`~dvmcli.batch.plan_groups` order (``reorder=False``: as given).
 
     Raises:
         ValueError, InputError, WeightsError: what kept the workers from building their
@@ -110,7 +116,10 @@ def run_processes(
         # Pairs that share a reference go to one worker together (its feature cache then
         # extracts the reference once). Unreadable and duplicate lines need no worker, but
         # keep their place in that order.
-        groups = group_by_reference(items, reorder=reorder)
+        if reorder:
+            groups = plan_groups(items, config.crop_scale)
+        else:
+            groups = group_by_reference(items, reorder=False)
         futures = [None if isinstance(g[0][1], InputError) else pool.submit(_work, g) for g in groups]
         try:
             for group, fut in zip(groups, futures, strict=True):

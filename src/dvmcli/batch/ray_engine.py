@@ -20,7 +20,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference, reference_order
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference, plan_groups
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -86,13 +86,14 @@ def run_ray(
     reorder: bool = True,
 ) -> None:
     """Estimate ``items`` on ``actors`` Ray actors; results reach ``writer`` in
-    :func:`~dvmcli.batch.reference_order`."""
+    :func:`~dvmcli.batch.plan_groups` order (``reorder=False``: as given)."""
     if not ray_available():
         raise InputError("the ray engine needs the optional extra: pip install 'dvmcli[ray]'")
     import ray.data
 
-    good = [it for it in items if not isinstance(it[1], InputError)]
-    groups = [{"group": json.dumps(g)} for g in group_by_reference(good, reorder=reorder)]
+    planned = plan_groups(items, config.crop_scale) if reorder else group_by_reference(items, reorder=False)
+    good = [g for g in planned if not isinstance(g[0][1], InputError)]
+    groups = [{"group": json.dumps(g)} for g in good]
     results = iter(())
     if good:
         _init_ray(address)
@@ -111,7 +112,7 @@ def run_ray(
         rows = ds.iter_rows()
         results = (rec for row in rows for rec in json.loads(str(row["result"])))
     # Unreadable and duplicate lines need no worker; they keep their place in the output.
-    for pid, spec in reference_order(items) if reorder else items:
+    for pid, spec in (it for g in planned for it in g):
         rec = estimate_item(None, pid, spec) if isinstance(spec, InputError) else next(results)
         writer.write(rec, repeat=isinstance(spec, DuplicateId))
         advance()

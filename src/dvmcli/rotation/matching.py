@@ -20,6 +20,7 @@ import numpy as np
 
 from dvmcli.rotation.base import ROTATIONS, RotationEstimate
 from dvmcli.rotation.two_view import solve_rotation
+from dvmcli.sizes import DEFAULT_INPUT_SIZE, DEFAULT_MAX_UPSAMPLE, working_size
 
 __all__ = [
     "CONFIDENCE_FIT",
@@ -41,7 +42,6 @@ DEFAULT_FEATURES = "xfeat,aliked-n16"  # fast XFeat first; ALIKED where XFeat is
 # Crop side per extractor: learned features see small objects better upsampled;
 # SIFT keeps the classical baseline's 384.
 _INPUT_SIZE = {"sift": 384}
-DEFAULT_INPUT_SIZE = 512
 DEFAULT_MAX_KEYPOINTS = 1024  # extracted per crop; the cascade's gate reads how many a crop has
 # Of those, each extractor's matcher sees only its best-scored this many per crop (extractors
 # not listed: all). LighterGlue's cost grows ~quadratically with its points (median on the temple
@@ -86,10 +86,6 @@ _PRECHECK = {
     "xfeat": MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512),
     "aliked-n16": MatcherPrecheck(0.7, 10),
 }
-# A crop is made at most this many times larger than the object's square in the image (then
-# at least MIN_INPUT_SIZE): upsampling adds no detail, only pixels to run the networks on.
-DEFAULT_MAX_UPSAMPLE: float | None = 4.0
-MIN_INPUT_SIZE = 128
 
 # P(error < 15 deg) = sigmoid(a * log(1 + inliers) + b * inlier_share + c): a logistic
 # regression on the synth validation split (1,000 pairs of train-split objects at 128
@@ -176,16 +172,6 @@ def matching_confidence(inliers: int, matches: int, fit: dict | None = None) -> 
     return 1.0 / (1.0 + math.exp(-z))
 
 
-def working_size(side_px: float, input_size: int, max_upsample: float | None = DEFAULT_MAX_UPSAMPLE) -> int:
-    """Crop side for an object square of ``side_px`` image pixels: ``input_size``, or less where
-    that would upsample it more than ``max_upsample`` times (None: never less), as a multiple
-    of 32 and at least :data:`MIN_INPUT_SIZE`."""
-    if max_upsample is None:
-        return int(input_size)
-    want = math.ceil(float(side_px) * max_upsample / 32) * 32
-    return int(min(input_size, max(MIN_INPUT_SIZE, want)))
-
-
 @ROTATIONS.register("matching")
 class FeatureMatching:
     """Local features + matcher (default xfeat + LighterGlue), essential matrix or pure rotation."""
@@ -269,7 +255,7 @@ class FeatureMatching:
     def crop_size(self, side_px: float) -> int:
         """Crop side for an object square of ``side_px`` image pixels: ``input_size``, or less where
         that would upsample the object more than ``max_upsample`` times (a multiple of 32, at
-        least :data:`MIN_INPUT_SIZE`)."""
+        least :data:`dvmcli.sizes.MIN_INPUT_SIZE`)."""
         return working_size(side_px, self.input_size, self.max_upsample)
 
     def clear_cache(self) -> None:
