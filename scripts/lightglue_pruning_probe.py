@@ -77,8 +77,11 @@ def probe(args: argparse.Namespace) -> None:
                     lg.model.conf.depth_confidence = depth
                     t0 = time.perf_counter()
                     sol1, conf1, stats1, _ = m._stage(1, rc, qc, Kr, Kq)
-                    row["second"][name] = {"conf": conf1, "error_deg": err(sol1, R_gt), "matches": stats1.matches,
-                                           "model": stats1.model, "ms": 1e3 * (time.perf_counter() - t0)}  # fmt: skip
+                    ms = 1e3 * (time.perf_counter() - t0)
+                    row["second"][name] = {
+                        "conf": conf1, "error_deg": err(sol1, R_gt), "matches": stats1.matches,
+                        "model": stats1.model, "ms": ms,
+                    }  # fmt: skip
                 width, depth = next(iter(VARIANTS.values()))
                 lg._width_confidence = lg.model.conf.width_confidence = width
                 lg.model.conf.depth_confidence = depth
