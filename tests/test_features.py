@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import cv2
 import numpy as np
 import pytest
@@ -269,3 +271,20 @@ def test_pretrained_matcher_recovers_a_known_shift(name, precision):
     assert ok.mean() > 0.75  # XFeat's keypoints are whole pixels of its heatmap
     dense = ex.dense(a)
     assert dense.descriptors.shape[0] == ex.descriptor_dim
+
+
+def test_the_allocator_setting_applies_where_the_c_library_has_mallopt(monkeypatch):
+    import ctypes
+
+    from dvmcli import runtime
+
+    assert runtime.tune_allocator() is sys.platform.startswith("linux")  # glibc here
+    monkeypatch.setattr(runtime.sys, "platform", "darwin")
+    assert runtime.tune_allocator() is False  # nothing to call elsewhere
+
+    def no_libc(*_a, **_k):
+        raise OSError("no such library")
+
+    monkeypatch.setattr(runtime.sys, "platform", "linux")
+    monkeypatch.setattr(ctypes, "CDLL", no_libc)
+    assert runtime.tune_allocator() is False

@@ -65,7 +65,10 @@ def _init_worker(config: dict, threads: int, parent: int) -> None:
 
     import torch
 
+    from dvmcli.runtime import tune_allocator
+
     _exit_with_parent(parent)
+    tune_allocator()
     # A worker's results are all back in the parent when it is told to stop, and tearing
     # down an interpreter that holds torch and the models took ~0.5 s of every batch's end;
     # the last atexit handler registered runs first and skips that.

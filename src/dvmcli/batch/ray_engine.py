@@ -45,7 +45,9 @@ class EstimatorActor:
         import torch
 
         from dvmcli.api import Estimator
+        from dvmcli.runtime import tune_allocator
 
+        tune_allocator()
         if threads > 0:
             torch.set_num_threads(threads)
         self.est = Estimator.from_pretrained(config=EstimatorConfig(**config))

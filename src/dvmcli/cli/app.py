@@ -185,6 +185,9 @@ class DvmGroup(click.Group):
 @click.pass_context
 def cli(ctx: click.Context, debug: bool) -> None:
     """Relative pose of an unseen object from one reference photo (DVMNet++)."""
+    from dvmcli.runtime import tune_allocator
+
+    tune_allocator()
     ctx.obj = {"debug": debug}
 
 
