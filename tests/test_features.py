@@ -288,3 +288,44 @@ def test_the_allocator_setting_applies_where_the_c_library_has_mallopt(monkeypat
     monkeypatch.setattr(runtime.sys, "platform", "linux")
     monkeypatch.setattr(ctypes, "CDLL", no_libc)
     assert runtime.tune_allocator() is False
+
+
+def test_strict_maxima_are_kornias_nms_masks():
+    from kornia.geometry.subpix import nms2d
+
+    from dvmcli.features.peaks import strict_maxima
+
+    g = torch.Generator().manual_seed(0)
+    for trial in range(40):
+        h, w = (int(v) for v in torch.randint(2, 40, (2,), generator=g))
+        # continuous values, and small integers (ties and plateaus, which are never maxima)
+        x = torch.rand(1, 1, h, w, generator=g)
+        if trial % 2:
+            x = torch.randint(0, 5, (1, 1, h, w), generator=g).float()
+        for k in (1, 3, 5, 7):
+            assert torch.equal(strict_maxima(x, k), nms2d(x, (k, k), mask_only=True)), (h, w, k)
+    x = torch.rand(1, 1, 32, 32, generator=g)
+    x[0, 0, 9, 9] = float("nan")  # no maximum next to it, as kornia
+    assert torch.equal(strict_maxima(x, 5), nms2d(x, (5, 5), mask_only=True))
+    with pytest.raises(ValueError, match="odd"):
+        strict_maxima(x, 4)
+
+
+@pytest.mark.parametrize("pretrained", [False, pytest.param(True, marks=needs_wheels)])
+def test_xfeats_sparse_path_gives_kornias_keypoints(pretrained):
+    from dvmcli.features.extractors import xfeat_sparse
+
+    torch.manual_seed(0)
+    ex = get_extractor("xfeat", pretrained=pretrained)
+    if not pretrained:
+        ex.model.detection_threshold = 1e-4  # random weights: a flat heatmap, so keep its small peaks
+    imgs = [textured(128, seed=5)[:, :96], textured(130, seed=6)[:100]]  # a multiple of 32, and not
+    for img in imgs:
+        x = torch.from_numpy(np.stack([img, img[::-1]])).permute(0, 3, 1, 2).float() / 255
+        x = x.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            ours, theirs = xfeat_sparse(ex.model, x, 200), ex.model.detectAndCompute(x, top_k=200)
+        for a, b in zip(ours, theirs, strict=True):
+            assert len(b["keypoints"]) > 20
+            for key in ("keypoints", "scores", "descriptors"):
+                assert torch.equal(a[key], b[key]), key

@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from dvmcli.features.peaks import strict_maxima
+
 __all__ = ["sparse_forward", "supports_sparse"]
 
 
@@ -70,7 +72,9 @@ class _PointMap:
         """``(N, dim)`` unit descriptors at the integer pixels ``(ys, xs)`` ``(N,)`` (inside the image)."""
         parts = [self.full.index_select(0, ys * self.W + xs)]
         parts += [self._upsampled(rows, h, w, ys, xs) for rows, h, w in self.coarse]
-        return F.normalize(torch.cat(parts, 1), p=2, dim=1)
+        out = torch.cat(parts, 1)
+        # F.normalize's arithmetic, in place: no second (N, dim) buffer
+        return out.div_(torch.linalg.vector_norm(out, dim=1, keepdim=True).clamp_min_(1e-12))
 
     def sample(self, pos: torch.Tensor) -> torch.Tensor:
         """Bilinear samples at pixel positions ``pos`` ``(N, 2)`` ``(x, y)``: ``(N, dim)``; zero
@@ -101,6 +105,37 @@ def _score_map(model, scales: list[torch.Tensor], H: int, W: int) -> torch.Tenso
     for x, wgt in zip(scales[1:], split[1:], strict=True):
         s = s + F.interpolate(F.conv2d(x, wgt), size=(H, W), mode="bilinear", align_corners=True)
     return torch.sigmoid(model.score_head[1:](s))
+
+
+def _keypoints(dkd, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """kornia's ``DKD`` (top-k mode, sub-pixel soft-argmax) on one score map ``(1, 1, H, W)``:
+    keypoints ``(N, 2)`` normalised to ``[-1, 1]`` and their scores ``(N,)``.
+
+    The same steps, with the window of each keypoint read from the map instead of kornia's
+    ``Unfold`` of every pixel's window (25 values a pixel, 26 MB at 512 px) and the local
+    maxima of :func:`~dvmcli.features.peaks.strict_maxima`.
+    """
+    H, W = score.shape[-2:]
+    r, k = dkd.radius, dkd.kernel_size
+    s = score[0, 0]
+    best = s.masked_fill(~strict_maxima(s, k), float("-inf")).flatten()
+    top = torch.topk(best, min(dkd.top_k, H * W))
+    idx = top.indices[top.values > float("-inf")]
+    y, x = torch.div(idx, W, rounding_mode="trunc"), idx % W
+    # each keypoint's k x k window of the zero-padded map, in Unfold's order (row-major)
+    off = torch.arange(k)
+    padded = F.pad(s, (r, r, r, r))
+    patch = padded[(y[:, None, None] + off[None, :, None]), (x[:, None, None] + off[None, None, :])]
+    patch = patch.reshape(len(idx), k * k)
+    grid = dkd.hw_grid
+    x_exp = ((patch - patch.max(dim=1).values[:, None]) / dkd.temperature).exp()
+    residual = x_exp @ grid / x_exp.sum(dim=1, keepdim=True)
+    wh = torch.tensor([W - 1, H - 1], dtype=torch.float32)
+    kp = (torch.stack([x, y], dim=1).to(torch.float32) + residual) / wh * 2 - 1
+    kscore = F.grid_sample(
+        score[0:1], kp.view(1, 1, -1, 2).to(score.dtype), mode="bilinear", align_corners=True
+    )
+    return kp, kscore[0, 0, 0, :]
 
 
 def _descriptors(head, fmap: _PointMap, kp_px: torch.Tensor) -> torch.Tensor:
@@ -149,8 +184,11 @@ def sparse_forward(model, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     scales = [model.gate(c(x)) for c, x in zip(
         (model.conv1, model.conv2, model.conv3, model.conv4), (x1, x2, x3, x4), strict=True)]  # fmt: skip
     score = _score_map(model, scales, H, W)
-    keypoints, scores, _ = model.dkd(score, image_size=None)
+    if model.dkd.top_k > 0:
+        keypoints, scores = _keypoints(model.dkd, score)
+    else:  # kornia's threshold mode, which the extractors here do not use
+        keypoints, scores = (v[0] for v in model.dkd(score, image_size=None)[:2])
     wh = torch.tensor([W - 1, H - 1], dtype=torch.float32)
-    kp_px = wh * (keypoints[0] / 2 + 0.5)
+    kp_px = wh * (keypoints / 2 + 0.5)
     desc = _descriptors(model.desc_head, _PointMap(scales, H, W), kp_px)
-    return wh * (keypoints[0] + 1) / 2.0, desc, scores[0]
+    return wh * (keypoints + 1) / 2.0, desc, scores
