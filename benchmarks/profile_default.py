@@ -86,6 +86,9 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=40)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    from dvmcli.runtime import tune_allocator
+
+    tune_allocator()  # as the CLI runs
     torch.set_num_threads(args.threads)
     est = Estimator.from_pretrained()
     est.rotation.matcher.stage(1)  # built before timing
