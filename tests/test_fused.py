@@ -393,3 +393,41 @@ def test_a_detected_box_scales_the_confidence_by_its_calibrated_score():
     assert res.confidence == pytest.approx(0.3 * sure.confidence)
     e._detectors["lite"] = detector(0.3, False)  # a score that is no probability leaves it alone
     assert e(img, img.copy(), ref_bbox=(40, 40, 160, 160)).confidence == pytest.approx(sure.confidence)
+
+
+def test_a_shared_reference_file_is_read_and_cut_once(tmp_path, monkeypatch):
+    import os
+
+    from PIL import Image
+
+    import dvmcli.api as api
+    from dvmcli.api import Estimator
+
+    duck = EXAMPLES / "duck"
+    g = json.loads((duck / "gt.json").read_text())
+    ref = tmp_path / "ref.png"
+    Image.open(duck / "ref.png").save(ref)
+    kw = {"K": duck / "K.json", "bbox": g["bbox"], "ref_bbox": g["ref_bbox"]}
+    fresh = Estimator.from_pretrained(rotation="matching", features="xfeat")(ref, duck / "query.png", **kw)
+    reads, cuts = [], []
+    load, crop = api.load_image, Estimator.crop
+    monkeypatch.setattr(api, "load_image", lambda p: reads.append(str(p)) or load(p))
+    monkeypatch.setattr(
+        Estimator, "crop", lambda self, im, box, scale=None: cuts.append(1) or crop(self, im, box, scale)
+    )
+    e = Estimator.from_pretrained(rotation="matching", features="xfeat")
+    first = e(ref, duck / "query.png", **kw)
+    again = e(ref, duck / "query.png", **kw)
+    assert reads.count(str(ref)) == 1 and len(cuts) == 3  # the reference once, the query twice
+    # the cached image and crop give what a fresh estimator gives (nothing wrote into them)
+    np.testing.assert_array_equal(first.delta_R, fresh.delta_R)
+    np.testing.assert_array_equal(again.delta_R, fresh.delta_R)
+    # another box of the same reference is cut anew; a rewritten file is read anew
+    e(ref, duck / "query.png", **{**kw, "ref_bbox": [v + 1 for v in g["ref_bbox"]]})
+    assert reads.count(str(ref)) == 1 and len(cuts) == 5
+    Image.open(duck / "query.png").save(ref)
+    os.utime(ref, ns=(1, 1))
+    e(ref, duck / "query.png", **kw)
+    assert reads.count(str(ref)) == 2
+    with pytest.raises(api.InputError, match="image not found"):
+        e(tmp_path / "missing.png", duck / "query.png", **kw)

@@ -154,6 +154,9 @@ class Estimator:
         # The latest reference found from a prompt: (key, box, warning or None). Pairs that
         # share a reference (dvm batch and eval run them together) detect it once.
         self._ref_box: tuple[tuple, Detection, str | None] | None = None
+        # The latest reference read from a file, and its crops by (box, scale): pairs that share a
+        # reference (dvm batch and eval run them together) decode and cut it once.
+        self._ref_file: tuple[tuple, np.ndarray, dict] | None = None
 
     @classmethod
     def from_pretrained(
@@ -302,7 +305,7 @@ class Estimator:
 
     def _read_pair(self, ref: ImageLike, query: ImageLike, K: Any, K_ref: Any, warnings: list[str]) -> _Pair:
         """Both images and their intrinsics (defaults said in ``warnings``)."""
-        ref_img, ref_name = _image(ref, "reference")
+        ref_img, ref_name = self._reference_image(ref)
         q_img, q_name = _image(query, "query")
         qh, qw = q_img.shape[:2]
         rh, rw = ref_img.shape[:2]
@@ -318,6 +321,34 @@ class Estimator:
                 Kr = default_K(rw, rh)
                 warnings.append(f"no K for the reference: assumed focal {Kr[0, 0]:g} px at the image centre")
         return _Pair(ref_img, ref_name, q_img, q_name, Kq, Kr)
+
+    def _reference_image(self, ref: ImageLike) -> tuple[np.ndarray, str]:
+        """``_image(ref)``, from the cache where ``ref`` is the file read last (same path, size and
+        modification time)."""
+        if isinstance(ref, np.ndarray):
+            return _image(ref, "reference")
+        try:
+            st = Path(ref).stat()
+            key = (str(Path(ref).resolve()), st.st_mtime_ns, st.st_size)
+        except (OSError, TypeError, ValueError):  # a missing file: load_image says so, in its words
+            return _image(ref, "reference")
+        if self._ref_file is None or self._ref_file[0] != key:
+            img, _ = _image(ref, "reference")
+            self._ref_file = (key, img, {})
+        return self._ref_file[1], str(ref)
+
+    def _reference_crop(self, ref_img: np.ndarray, xyxy):
+        """``self.crop(ref_img, xyxy)``, kept for the cached reference image (a few boxes at most)."""
+        cached = self._ref_file
+        if cached is None or cached[1] is not ref_img:
+            return self.crop(ref_img, xyxy)
+        crops = cached[2]
+        key = (tuple(float(v) for v in xyxy), self.config.crop_scale)
+        if key not in crops:
+            if len(crops) >= 4:
+                crops.pop(next(iter(crops)))
+            crops[key] = self.crop(ref_img, xyxy)
+        return crops[key]
 
     def _detect(
         self, pair: _Pair, prompt, bbox, ref_bbox, warnings: list[str]
@@ -346,7 +377,7 @@ class Estimator:
 
     def _rotate(self, pair: _Pair, rbox: Detection, box: Detection, warnings: list[str]):
         """Crops and the rotation backend: ``(delta_R (3, 3), confidence, source)``, finite always."""
-        ref_crop, ref_cp = self.crop(pair.ref, rbox.xyxy)
+        ref_crop, ref_cp = self._reference_crop(pair.ref, rbox.xyxy)
         q_crop, q_cp = self.crop(pair.query, box.xyxy)
         est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(pair.K_ref), q_cp.crop_K(pair.K))
         warnings.extend(est.warnings)
