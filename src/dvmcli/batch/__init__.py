@@ -301,15 +301,20 @@ def full_size_pair(spec: dict | InputError, crop_scale: float = EstimatorConfig.
     return working_size(min(q, r) * crop_scale, DEFAULT_INPUT_SIZE) >= DEFAULT_INPUT_SIZE
 
 
-def plan_groups(items: list[Item], crop_scale: float = EstimatorConfig.crop_scale) -> list[list[Item]]:
+def plan_groups(
+    items: list[Item], crop_scale: float = EstimatorConfig.crop_scale, reorder: bool = True
+) -> list[list[Item]]:
     """:func:`group_by_reference`'s groups, those with the most :func:`full_size_pair` pairs
     first (ties in reference order): the order in which the engines run and write them.
+    ``reorder=False``: the groups of consecutive items as given, in their order.
 
     Why: a batch ends when its slowest worker does. Started last, the group of a few costly
     pairs runs on one core while the others idle; started first, the cheap groups fill in
     around it. Duplicates and unreadable lines weigh nothing, so they come after the first
     line of their id.
     """
+    if not reorder:
+        return group_by_reference(items, reorder=False)
     groups = group_by_reference(items)
     weight = [sum(full_size_pair(spec, crop_scale) for _, spec in g) for g in groups]
     return [groups[i] for i in sorted(range(len(groups)), key=lambda i: -weight[i])]
@@ -320,10 +325,7 @@ def run_local(
 ) -> None:
     """Estimate the items one after the other in this process, in :func:`plan_groups` order
     (``reorder=False``: as given)."""
-    items = list(items)
-    if reorder:
-        items = [it for g in plan_groups(items, est.config.crop_scale) for it in g]
-    for pid, spec in items:
+    for pid, spec in (it for g in plan_groups(list(items), est.config.crop_scale, reorder) for it in g):
         writer.write(estimate_item(est, pid, spec), repeat=isinstance(spec, DuplicateId))
         advance()
 

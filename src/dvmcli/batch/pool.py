@@ -16,7 +16,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference, plan_groups
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, plan_groups
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -119,10 +119,7 @@ def run_processes(
         # Pairs that share a reference go to one worker together (its feature cache then
         # extracts the reference once). Unreadable and duplicate lines need no worker, but
         # keep their place in that order.
-        if reorder:
-            groups = plan_groups(items, config.crop_scale)
-        else:
-            groups = group_by_reference(items, reorder=False)
+        groups = plan_groups(items, config.crop_scale, reorder)
         futures = [None if isinstance(g[0][1], InputError) else pool.submit(_work, g) for g in groups]
         try:
             for group, fut in zip(groups, futures, strict=True):

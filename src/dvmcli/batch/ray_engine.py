@@ -20,7 +20,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, group_by_reference, plan_groups
+from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, plan_groups
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
@@ -93,7 +93,7 @@ def run_ray(
         raise InputError("the ray engine needs the optional extra: pip install 'dvmcli[ray]'")
     import ray.data
 
-    planned = plan_groups(items, config.crop_scale) if reorder else group_by_reference(items, reorder=False)
+    planned = plan_groups(items, config.crop_scale, reorder)
     good = [g for g in planned if not isinstance(g[0][1], InputError)]
     groups = [{"group": json.dumps(g)} for g in good]
     results = iter(())
