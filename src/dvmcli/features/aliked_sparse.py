@@ -48,6 +48,12 @@ def _weighted_rows(rows: torch.Tensor, at: torch.Tensor, weight: torch.Tensor) -
     return F.embedding_bag(at, rows, per_sample_weights=weight.to(rows.dtype), mode="sum")
 
 
+def _bilinear_weights(lx: torch.Tensor, ly: torch.Tensor) -> torch.Tensor:
+    """``(N, 4)`` weights of the neighbours ``(x0, y0), (x1, y0), (x0, y1), (x1, y1)`` at the
+    fractional offsets ``lx``, ``ly`` ``(N,)``."""
+    return torch.stack([(1 - lx) * (1 - ly), lx * (1 - ly), (1 - lx) * ly, lx * ly], 1)
+
+
 class _PointMap:
     """ALIKED's descriptor map ``normalize(cat(x1, up2 x2, up8 x3, up32 x4))`` at asked pixels."""
 
@@ -63,10 +69,8 @@ class _PointMap:
         sx = xs.to(torch.float32) * ((w - 1) / (self.W - 1))
         y0, x0 = sy.long().clamp(max=h - 1), sx.long().clamp(max=w - 1)  # non-negative: floor
         y1, x1 = (y0 + 1).clamp(max=h - 1), (x0 + 1).clamp(max=w - 1)
-        ly, lx = sy - y0, sx - x0
         at = torch.stack([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1], 1)
-        weight = torch.stack([(1 - lx) * (1 - ly), lx * (1 - ly), (1 - lx) * ly, lx * ly], 1)
-        return _weighted_rows(rows, at, weight)
+        return _weighted_rows(rows, at, _bilinear_weights(sx - x0, sy - y0))
 
     def pixels(self, ys: torch.Tensor, xs: torch.Tensor) -> torch.Tensor:
         """``(N, dim)`` unit descriptors at the integer pixels ``(ys, xs)`` ``(N,)`` (inside the image)."""
@@ -90,10 +94,10 @@ class _PointMap:
         # neighbouring samples share pixels: each distinct one is computed once
         at = cy.clamp(0, self.H - 1) * self.W + cx.clamp(0, self.W - 1)
         flat, back = torch.unique(at, return_inverse=True)
-        weight = torch.cat([(1 - lx) * (1 - ly), lx * (1 - ly), (1 - lx) * ly, lx * ly]) * inside
         n = len(pos)
+        weight = _bilinear_weights(lx, ly) * inside.view(4, n).T
         v = self.pixels(flat // self.W, flat % self.W)
-        return _weighted_rows(v, back.view(4, n).T, weight.view(4, n).T)
+        return _weighted_rows(v, back.view(4, n).T, weight)
 
 
 def _score_map(model, scales: list[torch.Tensor], H: int, W: int) -> torch.Tensor:

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 
 from dvmcli.errors import InputError, WeightsError
 from dvmcli.features.base import EXTRACTORS, DenseFeatures, Features, autocast, compute_dtype
+from dvmcli.features.peaks import strict_maxima
 from dvmcli.features.sources import load_weights
 
 __all__ = [
@@ -95,8 +96,6 @@ def xfeat_sparse(model, x: torch.Tensor, top_k: int) -> list[dict[str, torch.Ten
     512 px, one thread), and the 5 x 5 non-maximum suppression of
     :func:`~dvmcli.features.peaks.strict_maxima` (5.6 -> 1.2 ms).
     """
-    from dvmcli.features.peaks import strict_maxima
-
     H, W = x.shape[-2:]
     _H, _W = model._resized_size(H, W)
     x = x.float()
