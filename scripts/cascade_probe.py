@@ -53,6 +53,7 @@ class Recorder:
             t2 = time.perf_counter()
             n_kp = [len(f0), len(f1)]  # extracted; the matcher sees the best m.match_keypoints[i]
             f0, f1 = f0.strongest(m.match_keypoints[i]), f1.strongest(m.match_keypoints[i])
+            checked = m.mutual_check(i, f0, f1)  # the matcher's pre-check (not applied here)
             mm = mt(f0, f1)
             t3 = time.perf_counter()
             sol = None
@@ -63,6 +64,7 @@ class Recorder:
             conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(mm))
             self.rows.append({
                 "stage": ex.name, "kp": n_kp, "matches": len(mm),
+                "mutual": None if checked is None else len(checked[0]),
                 "inliers": 0 if sol is None else sol.n_inliers,
                 "n_essential": 0 if sol is None else sol.n_essential,
                 "n_rotation": 0 if sol is None else sol.n_rotation,

@@ -78,7 +78,12 @@ for share in (0.5, 0.8, 0.9):
     RULES[f"keypoint share >= {share}"] = lambda r, share=share: (
         r["stages"][0]["conf"] < CASCADE_STOP and min(r["stages"][0]["kp"]) >= share * DEFAULT_MAX_KEYPOINTS
     )
-for c in (0.01, 0.02, 0.05, 0.1):
+for n in (40, 60, 80, 100, 120, 150):
+    # XFeat's mutual neighbours at its pre-check's cosine (probe rows that record them)
+    RULES[f"first-stage mutual >= {n}"] = lambda r, n=n: (
+        r["stages"][0]["conf"] < CASCADE_STOP and (r["stages"][0].get("mutual") or 0) >= n
+    )
+for c in (0.01, 0.02, 0.05, 0.1, 0.2):
     RULES[f"first-stage confidence >= {c}"] = lambda r, c=c: CASCADE_STOP > r["stages"][0]["conf"] >= c
 
 
@@ -111,7 +116,8 @@ def main() -> None:
     for name, rule in RULES.items():
         out[name] = {s: replay(rows, rule) for s, rows in sets.items()}
         cells = [f"{s} {v['mean_deg']:.2f} deg, {v['second_runs']}/{v['pairs']} runs, "
-                 f"lost {v['rescues_lost']} ({v['good_rescues_lost']} <15), {v['rotation_ms_mean']:.0f} ms"
+                 f"lost {v['rescues_lost']} ({v['good_rescues_lost']} <15), {v['rotation_ms_median']:.0f} / "
+                 f"{v['rotation_ms_mean']:.0f} ms"
                  for s, v in out[name].items()]  # fmt: skip
         print(f"{name:34s} | " + " | ".join(cells))
     if args.json:

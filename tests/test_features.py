@@ -21,7 +21,7 @@ from dvmcli.features import (
     get_matcher,
     register_builtin_backends,
 )
-from dvmcli.features.matchers import MutualNearestNeighbour, lightglue_state_dict
+from dvmcli.features.matchers import MutualNearestNeighbour, lightglue_state_dict, mutual_neighbours
 from dvmcli.features.sources import WEIGHT_FILES, describe_sources, weight_path
 
 register_builtin_backends()
@@ -103,6 +103,22 @@ def test_mutual_nearest_neighbour_by_hand():
     assert pairs == {(0, 1), (1, 0)}
     empty = MutualNearestNeighbour()(a, _feats(np.zeros((0, 3))))
     assert len(empty) == 0
+
+
+def test_mutual_neighbours_at_several_floors_equal_one_matcher_per_floor():
+    rng = np.random.default_rng(4)
+    a, b = _feats(rng.normal(size=(60, 8))), _feats(rng.normal(size=(45, 8)))
+    floors = [(0.0, 1.0), (0.5, 1.0), (0.3, 0.9), (0.5, 0.8), (0.3, 0.9)]
+    counted = mutual_neighbours(a, b, floors)
+    assert len(counted) == len(floors)
+    for (cos, ratio), m in zip(floors, counted, strict=True):
+        one = MutualNearestNeighbour(ratio=ratio, min_similarity=cos)(a, b)
+        assert np.array_equal(m.idx0, one.idx0) and np.array_equal(m.idx1, one.idx1)
+        assert np.array_equal(m.scores, one.scores)
+    n = [len(m) for m in counted]
+    # stricter floors keep fewer
+    assert n[0] >= n[1] and n[0] >= n[2] >= n[3] and n[2] == n[4] and n[3] < n[0]
+    assert [len(m) for m in mutual_neighbours(a, _feats(np.zeros((0, 8))), floors[:2])] == [0, 0]
 
 
 @pytest.mark.parametrize("name", ["aliked-n16", "aliked-t16", "disk"])

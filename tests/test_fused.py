@@ -275,6 +275,14 @@ def test_the_learned_matcher_is_skipped_where_plain_mutual_matches_are_too_few()
     check = MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512)
     assert [check.verdict(n) for n in (49, 50, 249, 250)] == ["skip", "run", "run", "easy"]
     assert MatcherPrecheck(0.8, 50).verdict(10**6) == "run"  # no easy rule
+    distinct = MatcherPrecheck(0.8, 50, distinct_similarity=0.8, distinct_ratio=0.95, min_distinct=30)
+    assert distinct.floors == [(0.8, 1.0), (0.8, 0.95)] and MatcherPrecheck(0.7, 10).floors == [(0.7, 1.0)]
+    assert [distinct.verdict(60, n) for n in (29, 30)] == ["skip", "run"]
+    assert distinct.verdict(49, 10**6) == "skip" and distinct.verdict(60) == "run"  # no count: the first only
+    never = MatcherPrecheck(0.8, 0, distinct_similarity=0.8, distinct_ratio=0.95, min_distinct=10**6)
+    be = FeatureMatching(features="xfeat", precheck={"xfeat": never})
+    calls = spied(be)
+    assert be(img, img.copy(), K, K).confidence == 0.0 and calls == []  # the distinct floor decides
 
 
 def test_the_strongest_keypoints_keep_their_order_and_descriptors():

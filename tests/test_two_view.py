@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dvmcli.rotation.matching import matching_confidence
-from dvmcli.rotation.two_view import _kabsch_rays, rays, solve_rotation
+from dvmcli.rotation.two_view import _kabsch_rays, _pair_picks, rays, solve_rotation
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 
@@ -55,6 +55,23 @@ def test_pure_rotation_wins_without_parallax():
     p0, p1 = scene(R, np.zeros(3), noise=0.3)
     sol = solve_rotation(p0, p1, K, K)
     assert sol.model == "rotation" and angle_deg(sol.R, R) < 0.2
+
+
+def test_the_rotation_model_samples_are_drawn_once_per_count():
+    """The kept 2-point samples are the seeded draw itself: a pair's answer does not depend on
+    which pairs came before it, and no caller can change the draw another gets."""
+    for n, seed in ((8, 0), (57, 0), (57, 3), (300, 0)):
+        rng = np.random.default_rng(seed)
+        fresh = np.array([rng.choice(n, 2, replace=False) for _ in range(min(200, n * (n - 1) // 2))])
+        kept = _pair_picks(n, seed)
+        assert np.array_equal(kept, fresh) and kept is _pair_picks(n, seed)
+        assert (kept[:, 0] != kept[:, 1]).all() and not kept.flags.writeable
+    R = Rotation.from_euler("xyz", [5, -8, 12], degrees=True).as_matrix()
+    p0, p1 = scene(R, np.zeros(3), noise=0.3, outliers=0.2)
+    first = solve_rotation(p0, p1, K, K)
+    solve_rotation(p1[:50], p0[:50], K, K)  # another pair in between
+    again = solve_rotation(p0, p1, K, K)
+    assert np.array_equal(first.R, again.R) and np.array_equal(first.inliers, again.inliers)
 
 
 def test_the_same_image_twice_is_the_identity():

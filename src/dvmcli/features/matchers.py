@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -11,7 +12,10 @@ from dvmcli.errors import WeightsError
 from dvmcli.features.base import MATCHERS, Features, Matches, compute_dtype
 from dvmcli.features.sources import load_weights
 
-__all__ = ["LightGlueMatcher", "MutualNearestNeighbour", "lightglue_checkpoint", "lightglue_state_dict"]
+__all__ = [
+    "LightGlueMatcher", "MutualNearestNeighbour", "lightglue_checkpoint", "lightglue_state_dict",
+    "mutual_neighbours",
+]  # fmt: skip
 
 # Architecture of each LightGlue checkpoint (the wheels' files carry no config). Point pruning
 # (width) is on for all; LighterGlue's adaptive depth stays off although its file has the heads:
@@ -156,25 +160,42 @@ class MutualNearestNeighbour:
         self.ratio = float(ratio)  # nearest / second-nearest distance must be below this (1: off)
         self.min_similarity = float(min_similarity)  # cosine similarity floor
 
-    @torch.inference_mode()
     def __call__(self, f0: Features, f1: Features) -> Matches:
-        if len(f0) == 0 or len(f1) == 0:
-            return _empty(self.name)
-        sim = f0.descriptors.float() @ f1.descriptors.float().T  # (N0, N1)
-        best01 = sim.argmax(dim=1)
-        best10 = sim.argmax(dim=0)
-        i0 = torch.arange(sim.shape[0])
-        keep = best10[best01] == i0
-        s = sim[i0, best01]
-        keep &= s >= self.min_similarity
-        if self.ratio < 1 and sim.shape[1] >= 2:
-            top2 = sim.topk(2, dim=1).values
-            d = (2 - 2 * top2.clamp(-1, 1)).clamp_min(0).sqrt()
-            keep &= d[:, 0] < self.ratio * d[:, 1]
-        i0 = i0[keep]
-        return Matches(
-            i0.numpy().astype(np.int64),
+        return mutual_neighbours(f0, f1, [(self.min_similarity, self.ratio)], self.name)[0]
+
+
+@torch.inference_mode()
+def mutual_neighbours(
+    f0: Features, f1: Features, floors: Sequence[tuple[float, float]], name: str = "mnn"
+) -> list[Matches]:
+    """Mutual nearest neighbours of ``f0`` and ``f1`` by cosine, once per ``(min_similarity,
+    ratio)`` floor (Lowe's ratio on distances; 1: off), from one similarity matrix.
+
+    Returns one :class:`Matches` per floor, in the floors' order; ``idx0`` ascending.
+    """
+    if len(f0) == 0 or len(f1) == 0:
+        return [_empty(name) for _ in floors]
+    sim = f0.descriptors.float() @ f1.descriptors.float().T  # (N0, N1)
+    best01 = sim.argmax(dim=1)
+    best10 = sim.argmax(dim=0)
+    i0 = torch.arange(sim.shape[0])
+    mutual = best10[best01] == i0
+    s = sim[i0, best01]
+    ratios = sorted({r for _, r in floors if r < 1}) if sim.shape[1] >= 2 else []
+    ratio_ok = {}
+    if ratios:  # distances to the nearest and second nearest, computed once for every ratio
+        d = (2 - 2 * sim.topk(2, dim=1).values.clamp(-1, 1)).clamp_min(0).sqrt()
+        ratio_ok = {r: d[:, 0] < r * d[:, 1] for r in ratios}
+    out = []
+    for min_similarity, ratio in floors:
+        keep = mutual & (s >= min_similarity)
+        if ratio in ratio_ok:
+            keep &= ratio_ok[ratio]
+        idx = i0[keep]
+        out.append(Matches(
+            idx.numpy().astype(np.int64),
             best01[keep].numpy().astype(np.int64),
             ((s[keep] + 1) / 2).clamp(0, 1).numpy().astype(np.float32),
-            self.name,
-        )
+            name,
+        ))  # fmt: skip
+    return out

@@ -61,11 +61,28 @@ class MatcherPrecheck:
     min_matches: int  # fewer such mutual matches between the points the matcher would see: skip it
     easy_matches: int | None = None  # at least this many: the matcher sees only ...
     easy_keypoints: int | None = None  # ... the best-scored this many points per crop (None: no such rule)
+    # A second witness, of distinct matches: mutual neighbours at the cosine floor
+    # ``distinct_similarity`` whose nearest is clearly nearer than the second nearest (Lowe's
+    # ``distinct_ratio`` on distances). Fewer than ``min_distinct``: skip as well (None: no such rule).
+    distinct_similarity: float | None = None
+    distinct_ratio: float = 1.0
+    min_distinct: int = 0
 
-    def verdict(self, n_mutual: int) -> str:
-        """What the matcher does at ``n_mutual`` mutual matches: "skip" (not run), "easy" (runs
-        on ``easy_keypoints`` a crop) or "run"."""
+    @property
+    def floors(self) -> list[tuple[float, float]]:
+        """The ``(cosine floor, ratio)`` of each count :meth:`verdict` reads, in its order."""
+        first = [(self.min_similarity, 1.0)]
+        if self.distinct_similarity is None:
+            return first
+        return first + [(self.distinct_similarity, self.distinct_ratio)]
+
+    def verdict(self, n_mutual: int, n_distinct: int | None = None) -> str:
+        """What the matcher does at ``n_mutual`` mutual matches (and ``n_distinct`` distinct ones,
+        where the rule has them): "skip" (not run), "easy" (runs on ``easy_keypoints`` a crop) or
+        "run"."""
         if n_mutual < self.min_matches:
+            return "skip"
+        if self.distinct_similarity is not None and n_distinct is not None and n_distinct < self.min_distinct:
             return "skip"
         if None not in (self.easy_keypoints, self.easy_matches) and n_mutual >= self.easy_matches:
             return "easy"
@@ -232,14 +249,8 @@ class FeatureMatching:
         ]
         # Per stage: when its learned matcher is skipped (None: always run; mutual nearest
         # neighbours are no learned matcher and are never pre-checked).
-        from dvmcli.features.matchers import MutualNearestNeighbour
-
         checks = _PRECHECK if precheck is None else precheck
         self.precheck = [None if m == "mnn" else checks.get(n) for n, m in self._stage_names]
-        self._mutual = [
-            None if c is None else MutualNearestNeighbour(ratio=1.0, min_similarity=c.min_similarity)
-            for c in self.precheck
-        ]
         self.gate = gate  # when a later cascade stage runs
         self.max_upsample = max_upsample  # crop side <= this x the object's square (None: input_size)
         files = tuple(dict.fromkeys(f for n, m in self._stage_names for f in weight_files(n, m)))
@@ -285,11 +296,13 @@ class FeatureMatching:
         """Stage ``i``'s :class:`MatcherPrecheck` on the features its matcher would see:
         ``(mutual matches, verdict)`` (:meth:`MatcherPrecheck.verdict`), or None where the
         stage has no check."""
+        from dvmcli.features.matchers import mutual_neighbours  # torch: imported with the features
+
         check = self.precheck[i]
         if check is None:
             return None
-        mnn = self._mutual[i](f0, f1)
-        return mnn, check.verdict(len(mnn))
+        counted = mutual_neighbours(f0, f1, check.floors)
+        return counted[0], check.verdict(*(len(m) for m in counted))
 
     def matcher_points(self, i: int, f0, f1, verdict: str | None):
         """The features stage ``i``'s matcher sees after its check's ``verdict``: the

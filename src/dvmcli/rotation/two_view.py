@@ -17,6 +17,7 @@ reference-camera coordinates to query-camera coordinates.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -68,6 +69,19 @@ def _ray_error_px(R: np.ndarray, b0: np.ndarray, b1: np.ndarray, f: float) -> np
     return np.arccos(c) * f
 
 
+@lru_cache(maxsize=256)
+def _pair_picks(n: int, seed: int) -> np.ndarray:
+    """The 2-point samples of :func:`_fit_rotation` for ``n`` matches: ``(h, 2)`` indices, read-only.
+
+    They depend only on ``n`` and the seed, and drawing them one by one cost as much as
+    solving and scoring every hypothesis (~2 ms a pair), so each count's draw is kept.
+    """
+    rng = np.random.default_rng(seed)
+    picks = np.array([rng.choice(n, 2, replace=False) for _ in range(min(200, n * (n - 1) // 2))])
+    picks.setflags(write=False)
+    return picks
+
+
 def _fit_rotation(b0, b1, f, thr_px, seed) -> tuple[np.ndarray, np.ndarray]:
     """Pure rotation by 2-point RANSAC on rays, then Kabsch on the inliers (twice).
 
@@ -75,9 +89,8 @@ def _fit_rotation(b0, b1, f, thr_px, seed) -> tuple[np.ndarray, np.ndarray]:
     inliers wins, as a loop over them would pick).
     """
     n = len(b0)
-    rng = np.random.default_rng(seed)
     best, best_in = np.eye(3), np.zeros(n, bool)
-    picks = np.array([rng.choice(n, 2, replace=False) for _ in range(min(200, n * (n - 1) // 2))])
+    picks = _pair_picks(n, int(seed))
     if len(picks):
         Rs = _kabsch_rays(b0[picks], b1[picks])  # (h, 3, 3)
         cos = np.clip(np.einsum("hij,nj,ni->hn", Rs, b0, b1), -1.0, 1.0)
