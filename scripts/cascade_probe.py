@@ -41,6 +41,11 @@ class Recorder:
         self.weights_name, self.sha256 = inner.weights_name, inner.sha256
         self.rows: list[dict] = []
 
+    def crop_size(self, side_px: float) -> int:
+        # The crops the default makes (object-sized); without this the estimator cut every crop
+        # at the full input size, which small objects never get.
+        return self.inner.crop_size(side_px)
+
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
         m = self.inner
         self.rows = []

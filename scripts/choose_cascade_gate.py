@@ -52,8 +52,8 @@ def stage_ms(s: dict, reference_cached: bool = False) -> float:
 
 def _first(row: dict) -> tuple[MatchStats, float, int, float]:
     """The gate's inputs for ``row``: first-stage stats, confidence, keypoint budget and the
-    smaller crop's share of the full size as the default sizes it (the probe's crops were all
-    512 px)."""
+    smaller crop's share of the full size as the default sizes it (probe rows written before the
+    probe cut crops as the default does were all 512 px)."""
     s = row["stages"][0]
     crop_px = min(working_size(side, DEFAULT_INPUT_SIZE) for side in row["crop_side_px"])
     stats = MatchStats(tuple(s["kp"]), s["matches"], s["inliers"], s["model"])

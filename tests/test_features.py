@@ -108,7 +108,7 @@ def test_mutual_nearest_neighbour_by_hand():
 def test_mutual_neighbours_at_several_floors_equal_one_matcher_per_floor():
     rng = np.random.default_rng(4)
     a, b = _feats(rng.normal(size=(60, 8))), _feats(rng.normal(size=(45, 8)))
-    floors = [(0.0, 1.0), (0.5, 1.0), (0.3, 0.9), (0.5, 0.8), (0.3, 0.9)]
+    floors = [(0.0, 1.0), (0.5, 1.0), (0.3, 0.9), (0.5, 0.8), (0.3, 0.9), (0.999, 0.9)]
     counted = mutual_neighbours(a, b, floors)
     assert len(counted) == len(floors)
     for (cos, ratio), m in zip(floors, counted, strict=True):
@@ -117,7 +117,7 @@ def test_mutual_neighbours_at_several_floors_equal_one_matcher_per_floor():
         assert np.array_equal(m.scores, one.scores)
     n = [len(m) for m in counted]
     # stricter floors keep fewer
-    assert n[0] >= n[1] and n[0] >= n[2] >= n[3] and n[2] == n[4] and n[3] < n[0]
+    assert n[0] >= n[1] and n[0] >= n[2] >= n[3] and n[2] == n[4] and n[3] < n[0] and n[5] == 0
     assert [len(m) for m in mutual_neighbours(a, _feats(np.zeros((0, 8))), floors[:2])] == [0, 0]
 
 

@@ -181,11 +181,17 @@ def mutual_neighbours(
     i0 = torch.arange(sim.shape[0])
     mutual = best10[best01] == i0
     s = sim[i0, best01]
-    ratios = sorted({r for _, r in floors if r < 1}) if sim.shape[1] >= 2 else []
+    tested = [(c, r) for c, r in floors if r < 1] if sim.shape[1] >= 2 else []
     ratio_ok = {}
-    if ratios:  # distances to the nearest and second nearest, computed once for every ratio
-        d = (2 - 2 * sim.topk(2, dim=1).values.clamp(-1, 1)).clamp_min(0).sqrt()
-        ratio_ok = {r: d[:, 0] < r * d[:, 1] for r in ratios}
+    if tested:
+        # Distances to the nearest and second nearest, once for every ratio, and only for the
+        # rows a ratio test can keep (mutual, above the loosest such floor): a fraction of them.
+        rows = torch.nonzero(mutual & (s >= min(c for c, _ in tested))).squeeze(1)
+        d = (2 - 2 * sim[rows].topk(2, dim=1).values.clamp(-1, 1)).clamp_min(0).sqrt()
+        for r in {r for _, r in tested}:
+            ok = torch.zeros(sim.shape[0], dtype=torch.bool)
+            ok[rows] = d[:, 0] < r * d[:, 1]
+            ratio_ok[r] = ok
     out = []
     for min_similarity, ratio in floors:
         keep = mutual & (s >= min_similarity)

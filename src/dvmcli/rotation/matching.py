@@ -99,10 +99,19 @@ class MatcherPrecheck:
 # on its 512 best points gave the answers of 768 (replayed means within 0.1 deg on every set) at
 # about half the matcher's cost; from 150 down it began to cost fox 0.2 deg and co3d-apple more
 # second-stage runs.
+# The distinct witness (docs/results.md, "Distinct matches"): of the mutual neighbours at a looser
+# cosine, those whose nearest is clearly nearer than their second nearest (Lowe's ratio on
+# distances). LighterGlue ran on most untextured synth pairs (their flat or repeated patches pass
+# the 0.8 count) and answered almost none; with XFeat's at cosine 0.7, ratio 0.95, the fewest of
+# a pair whose answer the default kept within 15 deg were 31 (textured synth test split; 41 on
+# its val split, 61 on the real photos), so under 25 the matcher is skipped: LighterGlue ran on
+# 26-66% fewer plain synth pairs and 21% fewer textured ones, every mean error as it was. ALIKED's
+# at cosine 0.6, ratio 0.9: the fewest such answers 12, so under 8 LightGlue is skipped.
 _PRECHECK = {
-    "xfeat": MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512),
-    "aliked-n16": MatcherPrecheck(0.7, 10),
-}
+    "xfeat": MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512,
+                             distinct_similarity=0.7, distinct_ratio=0.95, min_distinct=25),
+    "aliked-n16": MatcherPrecheck(0.7, 10, distinct_similarity=0.6, distinct_ratio=0.9, min_distinct=8),
+}  # fmt: skip
 
 # P(error < 15 deg) = sigmoid(a * log(1 + inliers) + b * inlier_share + c): a logistic
 # regression on the synth validation split (1,000 pairs of train-split objects at 128
