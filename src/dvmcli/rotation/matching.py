@@ -105,8 +105,9 @@ class MatcherPrecheck:
 # the 0.8 count) and answered almost none; with XFeat's at cosine 0.7, ratio 0.95, the fewest of
 # a pair whose answer the default kept within 15 deg were 31 (textured synth test split; 41 on
 # its val split, 61 on the real photos), so under 25 the matcher is skipped: LighterGlue ran on
-# 26-66% fewer plain synth pairs and 21% fewer textured ones, every mean error as it was. ALIKED's
-# at cosine 0.6, ratio 0.9: the fewest such answers 12, so under 8 LightGlue is skipped.
+# 26-66% fewer plain synth pairs and 21% fewer textured ones. ALIKED's at cosine 0.6, ratio 0.9:
+# the fewest such answers 12, so under 8 LightGlue is skipped. End to end (`dvm eval`) every set's
+# mean error stayed, but textured val's (90.64 -> 90.70 deg: one second-stage answer skipped).
 _PRECHECK = {
     "xfeat": MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512,
                              distinct_similarity=0.7, distinct_ratio=0.95, min_distinct=25),
