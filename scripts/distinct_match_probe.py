@@ -3,6 +3,8 @@
     python scripts/distinct_match_probe.py count PAIRS PROBE -o counts.jsonl [--threads 2]
     python scripts/distinct_match_probe.py replay --probes probe_a.jsonl ... --counts counts_a.jsonl ...
         [--first 0.8/0.95:25 0.8/0.95:30] [--second 0.6/0.9:10]
+    python scripts/distinct_match_probe.py replay-easy --rows rows_a.jsonl ... --counts counts_a.jsonl ...
+        [--easy 150 120 100]
 
 ``PROBE`` holds the rows of ``scripts/cascade_probe.py`` for the same pairs (what LighterGlue and
 LightGlue answered on every pair, their milliseconds). ``count`` makes each pair's crops as the
@@ -19,6 +21,10 @@ LightGlue). A skipped first stage is 0 confident, so the gate may send the pair 
 second. Per set: mean error, median / mean ms of the rotation stage (the probe's), how often each
 matcher ran, and pairs whose skip needs a second stage the probe did not run (counted as the
 identity).
+
+``replay-easy`` replays the default's easy-pair rule (LighterGlue on XFeat's 512 best points)
+extended to pairs with at least ``--easy`` distinct matches, on the rows of
+``scripts/keypoint_budget_probe.py probe`` (which hold the 768- and 512-point answers).
 """
 
 from __future__ import annotations
@@ -162,6 +168,51 @@ def replay(args: argparse.Namespace) -> None:
         print(f"{fr}, {sr} | " + " | ".join(cells))
 
 
+def replay_easy(args: argparse.Namespace) -> None:
+    """Easy pairs (LighterGlue on 512 points) also where distinct matches are many, replayed on
+    ``scripts/keypoint_budget_probe.py`` rows (their 512 px crops, 768- and 512-point first
+    stages, the second stage) with this script's counts for the same pairs."""
+    from dvmcli.rotation.fused import FusionConfig
+    from dvmcli.rotation.matching import _PRECHECK, CASCADE_STOP, cascade_pick
+
+    threshold, first, second = FusionConfig().matcher_confidence, _PRECHECK["xfeat"], _PRECHECK["aliked-n16"]
+
+    def pair(row, c, easy_distinct) -> tuple[float, float, bool]:
+        mutual, distinct = (c["first"][_key(*fl)] for fl in first.floors)
+        if mutual < first.min_matches or distinct < first.min_distinct:
+            x, ms, easy = {"conf": 0.0, "error_deg": 0.0}, row["first"]["512_768"]["ms"]["extract"], False
+        else:
+            easy = mutual >= first.easy_matches or (easy_distinct is not None and distinct >= easy_distinct)
+            x = row["first"]["512_512" if easy else "512_768"]
+            ms = sum(x["ms"].values())
+        stages = [x]
+        b = (row.get("second") or {}).get("512_1024")
+        if x["conf"] < CASCADE_STOP and b is not None:
+            b, ms = dict(b), ms + b["ms"]["extract"]
+            n = [c.get("second", {}).get(_key(*fl), 0) for fl in second.floors]
+            if n[0] < second.min_matches or n[1] < second.min_distinct:
+                b["conf"] = 0.0
+            else:
+                ms += b["ms"]["match"] + b["ms"]["solve"]
+            stages.append(b)
+        pick = cascade_pick(stages, lambda st: st["conf"])
+        return (pick["error_deg"] if pick["conf"] >= threshold else row["identity_error_deg"]), ms, easy
+
+    sets = {}
+    for rp, cp in zip(args.rows, args.counts, strict=True):
+        counts = {c["id"]: c for c in map(json.loads, cp.read_text().splitlines())}
+        rows = [r for r in map(json.loads, rp.read_text().splitlines()) if r["id"] in counts]
+        sets[rp.stem] = (rows, counts)
+    print("per set: mean error; median ms (the rows' own, one thread); easy pairs")
+    print("easy where distinct >= | " + " | ".join(f"{s} ({len(r)})" for s, (r, _) in sets.items()))
+    for d in [None, *args.easy]:
+        cells = []
+        for rows, counts in sets.values():
+            err, ms, easy = zip(*(pair(r, counts[r["id"]], d) for r in rows), strict=True)
+            cells.append(f"{np.mean(err):.2f}; {np.median(ms):.0f}; {sum(easy)}")
+        print(f"{'never' if d is None else d} | " + " | ".join(cells))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -175,8 +226,12 @@ def main() -> None:
     r.add_argument("--counts", nargs="+", type=Path, required=True)
     r.add_argument("--first", nargs="+", default=["0.8/0.95:25", "0.8/0.95:30", "0.7/0.95:40"])
     r.add_argument("--second", nargs="+", default=["0.6/0.9:10", "0.6/0.9:12", "0.7/0.9:8"])
+    e = sub.add_parser("replay-easy")
+    e.add_argument("--rows", nargs="+", type=Path, required=True)
+    e.add_argument("--counts", nargs="+", type=Path, required=True)
+    e.add_argument("--easy", nargs="+", type=int, default=[200, 150, 120, 100, 80])
     args = ap.parse_args()
-    count(args) if args.cmd == "count" else replay(args)
+    {"count": count, "replay": replay, "replay-easy": replay_easy}[args.cmd](args)
 
 
 if __name__ == "__main__":
