@@ -63,7 +63,8 @@ class MatcherPrecheck:
     easy_keypoints: int | None = None  # ... the best-scored this many points per crop (None: no such rule)
     # A second witness, of distinct matches: mutual neighbours at the cosine floor
     # ``distinct_similarity`` whose nearest is clearly nearer than the second nearest (Lowe's
-    # ``distinct_ratio`` on distances). Fewer than ``min_distinct``: skip as well (None: no such rule).
+    # ``distinct_ratio`` on distances). Fewer than ``min_distinct``: skip as well
+    # (``distinct_similarity`` None: no such rule).
     distinct_similarity: float | None = None
     distinct_ratio: float = 1.0
     min_distinct: int = 0
