@@ -483,6 +483,14 @@ def test_reference_without_box_is_found_from_the_prompt(scenes):
     assert [c.get("reference") is None for c in calls] == [False]  # only the query was detected
     est(scenes / p["query"], scenes / p["query"], prompt="blue", K=p["K"], K_ref=p["K"])
     assert [c.get("reference") is None for c in calls] == [False, True, False]  # another prompt
+    # an array reference (no file to key it by) is recognised by its pixels
+    from dvmcli.io.images import load_image
+
+    arr = load_image(scenes / p["query"])
+    calls.clear()
+    for _ in range(2):
+        est(arr.copy(), scenes / p["query"], prompt=p["prompt"], K=p["K"], K_ref=p["K"])
+    assert [c.get("reference") is None for c in calls] == [True, False, False]
     never = Estimator.from_pretrained(
         features="xfeat"
     )  # the default: a reference without a box is used whole

@@ -216,13 +216,16 @@ class Estimator:
         """The reference's box when none is given: the whole image, unless a prompt finds the
         object in a reference that is not an object-centred crop (its box under
         ``config.ref_centred_area`` of the image)."""
-        h, w = ref_img.shape[:2]
         full = self._detector("full-image")(ref_img)
         name = self.config.detector or self.config.default_detector
         if prompt is None or self.config.ref_detection == "never" or name in ("given", "full-image"):
             return full
-        digest = hashlib.blake2b(np.ascontiguousarray(ref_img).data, digest_size=16).digest()
-        key = (ref_img.shape, digest, str(prompt), name)
+        if self._ref_file is not None and self._ref_file[1] is ref_img:
+            image_key = self._ref_file[0]  # the file it was read from: no need to hash its pixels
+        else:
+            digest = hashlib.blake2b(np.ascontiguousarray(ref_img).data, digest_size=16).digest()
+            image_key = (ref_img.shape, digest)
+        key = (image_key, str(prompt), name)
         if self._ref_box is None or self._ref_box[0] != key:
             self._ref_box = (key, *self._find_reference(ref_img, prompt, name, full))
         box, warning = self._ref_box[1:]
