@@ -104,7 +104,7 @@ def xfeat_sparse(model, x: torch.Tensor, top_k: int) -> list[dict[str, torch.Ten
     x = x.to(next(model.net.parameters()).dtype)
     B = x.shape[0]
     M1, K1, H1 = model.net(x)
-    M1 = F.normalize(M1.to(x.dtype), dim=1).to(x.dtype)
+    M1 = F.normalize(M1.to(x.dtype), dim=1)
     K1h = model._get_kpts_heatmap(K1)
     peaks = strict_maxima(K1h, 5) & (K1h > model.detection_threshold)
     found = [p.nonzero()[..., 1:].flip(-1) for p in peaks]
