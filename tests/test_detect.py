@@ -322,6 +322,22 @@ def test_lite_finds_unseen_objects_in_clutter(scenes, lite):
     assert both >= 0.35 and both > prompt + 0.1, (both, prompt)
 
 
+def test_target_peaks_are_kept_beside_the_proposal_cap(scenes):
+    """The target head's peaks join the proposals beyond max_proposals: two head peaks and up to
+    four target peaks, never more, and more than two on a cluttered scene."""
+    counts = []
+    for p in _pairs(scenes)[:6]:
+        q = np.asarray(Image.open(scenes / p["query"]).convert("RGB"))
+        ref = np.asarray(Image.open(scenes / p["ref"]).convert("RGB"))
+        n = {}
+        for t in (0, 4):
+            det = LiteDetector(max_proposals=2, target_proposals=t, refine=False)
+            n[t] = len(det.proposals(q, None, ref, p["ref_bbox"])[0])
+        assert n[0] <= 2 and n[4] <= 6, n
+        counts.append(n[4])
+    assert max(counts) > 2, counts
+
+
 def test_ranking_uses_the_reference(scenes, lite):
     """Each proposal's similarity: higher for the proposal on the target than on the others, mostly."""
     wins = []

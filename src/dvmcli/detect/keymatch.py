@@ -49,8 +49,10 @@ MATCH_CONTEXT = 1.25  # crop side / the box's longer side: a rim of background, 
 MATCH_KEYPOINTS = 256
 MATCH_SIMILARITY = 0.8  # cosine floor of a mutual nearest neighbour (0.7 and 0.85 ranked no better)
 # A candidate overlapping an earlier one more than this shares its count instead of a crop of its own
-# (the ten reported candidates hold near-copies: a proposal and its refined box).
-DUPLICATE_IOU = 0.9
+# (the ten reported candidates hold near-copies: a proposal and its refined box). At 0.7 the ten
+# need 6.7 crops on the temple composites, 8.7 at 0.9, and found as many targets on them and on our
+# synth scenes; at 0.6 (6.0 crops) one composite in 60 was lost.
+DUPLICATE_IOU = 0.7
 
 
 @dataclass(frozen=True)

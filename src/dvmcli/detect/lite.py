@@ -112,7 +112,11 @@ class LiteConfig:
     # re-ranked by their keypoint matches to the reference box (0: off; it needs a reference). 10, the
     # candidates reported: the target was among them in 0.617 of the temple composites, first in 0.367.
     match_check: int = 10
-    target_proposals: int = 6  # the target head's best peaks added as proposals (0: none; needs a reference)
+    # The target head's best peaks added as proposals (0: none; needs a reference), kept beside the
+    # max_proposals of the proposal head: ranked by the proposal head's objectness, they used to be
+    # crowded out where the scene holds many objects. On the temple composites the two heads' peaks
+    # (24 and 6, 24 and 12) held a box at IoU >= 0.5 in 0.650 and 0.733 of the queries.
+    target_proposals: int = 12
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is
     # used too unless a proposal's appearance cosine beats the whole query's by this much (None: never).
     whole_image_margin: float | None = 0.1
@@ -580,7 +584,8 @@ class LiteDetector:
             boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, H)
             ok = (boxes[:, 2] - boxes[:, 0] >= 2) & (boxes[:, 3] - boxes[:, 1] >= 2)
             boxes, obj = boxes[ok], obj[ok]
-        keep = nms(boxes, obj, self.config.nms_iou)[: self.config.max_proposals]
+        cap = self.config.max_proposals + (self.config.target_proposals if tgt is not None else 0)
+        keep = nms(boxes, obj, self.config.nms_iou)[:cap]
         boxes, obj = boxes[keep], obj[keep]
         if self.config.refine and len(boxes):
             boxes, obj = self._refined(boxes, obj, out)
