@@ -187,6 +187,30 @@ def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path)
     assert isinstance(loaded.refiner, RefineHead) and torch.equal(loaded.fusion["w"], fusion["w"])
 
 
+def test_by_default_every_reported_candidate_is_refined(tiny_det):
+    # The keypoint check re-ranks the best LiteConfig.match_check candidates and the result reports
+    # LiteConfig.keep: by default all of them come out of the second stage (refined and re-scored).
+    cfg = LiteConfig()
+    assert cfg.second_stage >= max(cfg.match_check, cfg.keep)
+    img, ref_img, ref_box = _scene()
+    boxes, feats, _ = tiny_det.proposals(img, None, ref_img, ref_box)
+    order = np.argsort(-tiny_det.rank(feats), kind="stable")
+    state = {"refine." + k: v for k, v in _shifting_refiner(0.05).state_dict().items()}
+    state["fuse.w"], state["fuse.b"] = torch.tensor([1.0, 0.0]), torch.tensor(0.0)
+    refiner, fusion = refine_parts(state)
+    det = LiteDetector(head=tiny_det.head, appearance=tiny_det.appearance, target=tiny_det.target,
+                       refiner=refiner, fusion=fusion, pretrained=False, min_score=0.0)  # fmt: skip
+    det.extractor = tiny_det.extractor
+    d = det(img, reference=ref_img, reference_box=ref_box)
+    k = min(cfg.second_stage, len(order))
+    assert len(d.proposals) == min(cfg.keep, len(order)) and k >= len(d.proposals)
+    top = boxes[order[:k]]
+    want = apply_deltas(top, np.tile([0.05, 0, 0.05, 0], (k, 1)), crop_windows(top))
+    want[:, [0, 2]] = want[:, [0, 2]].clip(0, img.shape[1])
+    for q in d.proposals:
+        assert np.abs(want - np.array(q["xyxy"])).max(1).min() < 1e-6  # a refined box, not a first-stage one
+
+
 def test_second_stage_config_is_checked():
     with pytest.raises(ValueError, match="second_stage"):
         LiteConfig(second_stage=-1)

@@ -53,13 +53,13 @@ def estimation_options(f):
             "--second-stage",
             type=click.IntRange(0),
             help="Lite detector: its best proposals that the second stage refines on a zoomed crop, "
-            "verifies and re-ranks (default 7; 0: off).",
+            "verifies and re-ranks (default 20; 0: off).",
         ),
         _meta_option(
             "--match-check",
             type=click.IntRange(0),
             help="Lite detector: its best candidates re-ranked by keypoint matches to the reference box "
-            "(default 10; 0: off, about 100 ms faster a query).",
+            "(default 14; 0: off, faster but finds fewer objects).",
         ),
         click.option(
             "--detect-ref",

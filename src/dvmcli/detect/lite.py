@@ -101,17 +101,21 @@ class LiteConfig:
     # The second stage (dvmcli.detect.refine): the first stage's best proposals re-examined on a
     # zoomed crop, their boxes corrected, their scores fused (and, for more than one, re-ranked).
     # 0: off. It needs a reference, a refinement head in the weights, and a ranking that reads the
-    # reference ("both" or "reference"). 7: with the verifier (dvmcli.detect.verify) trained on five
-    # folders of scenes, re-ranking the best 7 finds the most targets on the held-out training-split
-    # scenes whose objects no trained part saw (3, 6, 7, 8, 10, 14 and 20 compared there, the fusion
-    # fitted for each; deeper lists bring in as many confusers as targets); without a verifier,
-    # re-ranking found no more than the best 1 alone.
-    second_stage: int = 7
+    # reference ("both" or "reference"). 20: with the keypoint check after it (match_check), re-ranking
+    # the best 20 found the most targets on the temple composites (hit 0.567 / 0.533 / 0.517 on three
+    # sets at 7, 0.533 / 0.550 / 0.550 at 10, 0.567 / 0.550 / 0.567 at 14, 0.600 / 0.583 / 0.567 at 20,
+    # 0.600 / 0.583 / 0.550 at 30) and on the tabletop scenes (0.520 -> 0.530 of 200), one in a hundred
+    # fewer studio scenes (0.820 -> 0.810), for about a quarter more of the detector's time. Without
+    # the check, 7 was best on held-out training-split scenes (3 to 20 compared there).
+    second_stage: int = 20
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
     # The last look (dvmcli.detect.keymatch): the best this many candidates after the second stage are
-    # re-ranked by their keypoint matches to the reference box (0: off; it needs a reference). 10, the
-    # candidates reported: the target was among them in 0.617 of the temple composites, first in 0.367.
-    match_check: int = 10
+    # re-ranked by their keypoint matches to the reference box (0: off; it needs a reference). After
+    # the second stage's 20, checking 14 instead of 10 found 0.600 / 0.633 / 0.617 of the three temple
+    # composite sets (0.600 / 0.583 / 0.567 at 10), as many of 200 tabletop scenes (0.530) and one
+    # fewer of 200 studio scenes (0.810 -> 0.805). Before the second stage re-ranked 20, 14 had
+    # found one or two more composites and lost one tabletop and one studio scene.
+    match_check: int = 14
     # The target head's best peaks added as proposals (0: none; needs a reference), kept beside the
     # max_proposals of the proposal head: ranked by the proposal head's objectness, they used to be
     # crowded out where the scene holds many objects. On the temple composites the two heads' peaks
