@@ -146,6 +146,22 @@ def _shifting_refiner(dx: float, logit: float = 4.0) -> RefineHead:
     return head.eval()
 
 
+def _refining_detector(tiny_det, refiner, fusion, **overrides) -> LiteDetector:
+    """``tiny_det``'s heads and random XFeat with a second stage of ``refiner`` and ``fusion``."""
+    det = LiteDetector(head=tiny_det.head, appearance=tiny_det.appearance, target=tiny_det.target,
+                       refiner=refiner, fusion=fusion, pretrained=False, min_score=0.0,
+                       **overrides)  # fmt: skip
+    det.extractor = tiny_det.extractor  # the same random XFeat
+    return det
+
+
+def _shifted(boxes: np.ndarray, dx: float, width: int) -> np.ndarray:
+    """What :func:`_shifting_refiner` makes of ``boxes`` ``(N, 4)`` in an image ``width`` px wide."""
+    out = apply_deltas(boxes, np.tile([dx, 0, dx, 0], (len(boxes), 1)), crop_windows(boxes))
+    out[:, [0, 2]] = out[:, [0, 2]].clip(0, width)
+    return out
+
+
 def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path):
     img, ref_img, ref_box = _scene()
     boxes, feats, _ = tiny_det.proposals(img, None, ref_img, ref_box)
@@ -158,14 +174,9 @@ def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path)
     state["fuse.w"], state["fuse.b"] = torch.tensor([1.0, 0.0]), torch.tensor(0.0)
     refiner, fusion = refine_parts(state)
     assert isinstance(refiner, RefineHead) and set(fusion) == {"w", "b"}
-    det = LiteDetector(head=tiny_det.head, appearance=tiny_det.appearance, target=tiny_det.target,
-                       refiner=refiner, fusion=fusion, pretrained=False, min_score=0.0,
-                       second_stage=3)  # fmt: skip
-    det.extractor = tiny_det.extractor  # the same random XFeat
+    det = _refining_detector(tiny_det, refiner, fusion, second_stage=3)
     d = det(img, reference=ref_img, reference_box=ref_box)
-    top = boxes[order[:3]]
-    want = apply_deltas(top, np.tile([0.05, 0, 0.05, 0], (3, 1)), crop_windows(top))
-    want[:, [0, 2]] = want[:, [0, 2]].clip(0, img.shape[1])
+    want = _shifted(boxes[order[:3]], 0.05, img.shape[1])
     # The three refined boxes lead the proposals; the fusion weighs the first stage alone here.
     got = np.array([q["xyxy"] for q in d.proposals[:3]])
     k = [int(np.abs(want - g).max(1).argmin()) for g in got]
@@ -174,10 +185,7 @@ def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path)
     np.testing.assert_allclose([q["score"] for q in d.proposals[:3]], p[order[:3]][k], rtol=1e-6)
     assert [q["xyxy"] for q in d.proposals[3:]] == [list(b) for b in boxes[order[3 : len(d.proposals)]]]
     # Off: the first stage's answer.
-    off = LiteDetector(head=tiny_det.head, appearance=tiny_det.appearance, target=tiny_det.target,
-                       refiner=refiner, fusion=fusion, pretrained=False, min_score=0.0,
-                       second_stage=0)  # fmt: skip
-    off.extractor = tiny_det.extractor
+    off = _refining_detector(tiny_det, refiner, fusion, second_stage=0)
     assert off(img, reference=ref_img, reference_box=ref_box).xyxy == plain.xyxy
     # Weights files carry it: refine. and fuse. keys, loaded with the rest.
     path = tmp_path / "det.safetensors"
@@ -198,15 +206,10 @@ def test_by_default_every_reported_candidate_is_refined(tiny_det):
     state = {"refine." + k: v for k, v in _shifting_refiner(0.05).state_dict().items()}
     state["fuse.w"], state["fuse.b"] = torch.tensor([1.0, 0.0]), torch.tensor(0.0)
     refiner, fusion = refine_parts(state)
-    det = LiteDetector(head=tiny_det.head, appearance=tiny_det.appearance, target=tiny_det.target,
-                       refiner=refiner, fusion=fusion, pretrained=False, min_score=0.0)  # fmt: skip
-    det.extractor = tiny_det.extractor
-    d = det(img, reference=ref_img, reference_box=ref_box)
+    d = _refining_detector(tiny_det, refiner, fusion)(img, reference=ref_img, reference_box=ref_box)
     k = min(cfg.second_stage, len(order))
     assert len(d.proposals) == min(cfg.keep, len(order)) and k >= len(d.proposals)
-    top = boxes[order[:k]]
-    want = apply_deltas(top, np.tile([0.05, 0, 0.05, 0], (k, 1)), crop_windows(top))
-    want[:, [0, 2]] = want[:, [0, 2]].clip(0, img.shape[1])
+    want = _shifted(boxes[order[:k]], 0.05, img.shape[1])
     for q in d.proposals:
         assert np.abs(want - np.array(q["xyxy"])).max(1).min() < 1e-6  # a refined box, not a first-stage one
 
