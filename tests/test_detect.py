@@ -28,13 +28,16 @@ from dvmcli.detect.lite import (
 )
 from dvmcli.detect.maps import (
     IN_CHANNELS,
+    STRIDE,
     TARGET_IN_CHANNELS,
     best_descriptor_map,
     colour_backprojection,
     colour_histogram,
     colour_index,
+    head_inputs,
     region_histogram,
     target_inputs,
+    to_tensor,
 )
 from dvmcli.detect.prompt import colour_likelihood, colour_table, parse_prompt
 from dvmcli.eval.metrics import box_iou
@@ -336,6 +339,36 @@ def test_target_peaks_are_kept_beside_the_proposal_cap(scenes):
         assert n[0] <= 2 and n[4] <= 6, n
         counts.append(n[4])
     assert max(counts) > 2, counts
+
+
+def test_reference_cell_matching_features_follow_their_definition(scenes, lite):
+    """The chamfer and mutual ranking inputs (one product of every query cell with the reference's
+    cells, shared by all boxes) equal their definition box by box: the mean over the reference's
+    cells of the best cosine among the box's cells, and the share of reference cells whose best box
+    cell picks them back at a cosine above 0.7."""
+    p = _pairs(scenes)[0]
+    work = np.asarray(Image.open(scenes / p["query"]).convert("RGB").resize((128, 96)))
+    ref = lite.reference_features(np.asarray(Image.open(scenes / p["ref"]).convert("RGB")), p["ref_bbox"])
+    with torch.no_grad():
+        inp = head_inputs(lite.extractor, to_tensor(work))
+        out = lite.head(inp)[0]
+    boxes = np.array([[0, 0, 128, 96], [10.5, 4, 60, 50], [70, 30, 127.5, 95], [40, 40, 41, 41],
+                      [0, 60, 30, 96]])  # fmt: skip
+    feats = lite.rank_features(work, inp, out, boxes, np.full(len(boxes), 0.5), None, ref)
+    desc = inp[0, :64]
+    for b, f in zip(boxes, feats, strict=True):
+        x0, y0 = int(np.floor(b[0])), int(np.floor(b[1]))
+        x1, y1 = max(int(np.ceil(b[2])), x0 + 1), max(int(np.ceil(b[3])), y0 + 1)
+        c0, r0 = x0 // STRIDE, y0 // STRIDE
+        c1, r1 = max(c0 + 1, -(-x1 // STRIDE)), max(r0 + 1, -(-y1 // STRIDE))
+        side = max(b[2] - b[0], b[3] - b[1])
+        rs = min(ref.scales, key=lambda s: abs(np.log(max(side, 1.0) / s.object_px)))
+        sim = rs.cells @ desc[:, r0:r1, c0:c1].flatten(1)
+        best, nn_q = sim.max(1)
+        back = sim.argmax(0)[nn_q] == torch.arange(len(rs.cells))
+        assert f[RANK_FEATURES.index("chamfer")] == pytest.approx(float(best.mean()), abs=1e-6)
+        mutual = float((back & (best > 0.7)).float().mean())
+        assert f[RANK_FEATURES.index("mutual")] == pytest.approx(mutual, abs=1e-6)
 
 
 def test_ranking_uses_the_reference(scenes, lite):
