@@ -8,10 +8,14 @@ import torch
 
 from dvmcli.detect.keymatch import (
     MATCH_FUSION,
+    SHAPE_BINS,
+    SHAPE_CELLS,
     MatchFusion,
     fuse_matches,
     match_counts,
     mutual_count,
+    shape_descriptor,
+    shape_similarities,
 )
 from dvmcli.detect.lite import LiteConfig, LiteDetector
 from dvmcli.errors import InputError
@@ -52,6 +56,44 @@ def test_fusion_raises_only_a_clear_winner():
     off = fuse_matches(p, np.array([10, 60, 12, 9]), MatchFusion(weight=0.0))
     np.testing.assert_allclose(off, p, atol=1e-9)
     assert fuse_matches(np.zeros(0), np.zeros(0)).shape == (0,)
+
+
+def _outline(vertical: bool, size: int = 200) -> np.ndarray:
+    """A grey canvas with a dark bar, tall (``vertical``) or wide, centred in the box (50, 50, 150, 150)."""
+    image = np.full((size, size, 3), 200, np.uint8)
+    if vertical:
+        image[60:140, 90:110] = 30
+    else:
+        image[90:110, 60:140] = 30
+    return image
+
+
+def test_shape_descriptor_is_a_unit_histogram_of_edge_orientations():
+    box = (50.0, 50.0, 150.0, 150.0)
+    tall, wide = shape_descriptor(_outline(True), box), shape_descriptor(_outline(False), box)
+    assert tall.shape == (SHAPE_CELLS * SHAPE_CELLS * SHAPE_BINS,)
+    assert np.linalg.norm(tall) == pytest.approx(1.0) and tall.min() >= 0
+    # The same outline twice as large in its box's square reads the same; turned by 90 deg, not.
+    big = np.asarray(np.kron(_outline(True), np.ones((2, 2, 1))), np.uint8)
+    assert float(shape_descriptor(big, (100.0, 100.0, 300.0, 300.0)) @ tall) > 0.9
+    assert float(wide @ tall) < 0.5
+    # A tall bar's long sides have horizontal gradients (the bin at 0 deg), a wide one's vertical (90).
+    assert np.argmax(tall.reshape(-1, SHAPE_BINS).sum(0)) == 0
+    assert np.argmax(wide.reshape(-1, SHAPE_BINS).sum(0)) == SHAPE_BINS // 2
+    assert not shape_descriptor(np.full((200, 200, 3), 90, np.uint8), box).any()  # no edges
+    sims = shape_similarities(tall, _outline(True), np.array([box, [50, 50, 50, 150], [0, 0, 40, 40]]))
+    assert sims[0] == pytest.approx(1.0) and sims[1] == 0.0 and sims[2] < 0.9
+
+
+def test_fusion_adds_the_shape_cosine_to_the_logit():
+    p, n = np.array([0.6, 0.4, 0.5]), np.array([10, 11, 12])
+    shape = np.array([0.2, 0.5, 0.3])
+    fused = fuse_matches(p, n, shape=shape)
+    z = np.log(p / (1 - p)) + MATCH_FUSION.shape_weight * shape
+    np.testing.assert_allclose(fused, 1 / (1 + np.exp(-z)), atol=1e-12)
+    assert np.argmax(fused) == 1
+    np.testing.assert_allclose(fuse_matches(p, n, MatchFusion(shape_weight=0.0), shape=shape), p, atol=1e-12)
+    np.testing.assert_allclose(fuse_matches(p, n), p, atol=1e-12)  # without shapes: the counts alone
 
 
 @needs_wheels
@@ -106,7 +148,10 @@ def test_the_detectors_last_look_puts_the_matching_box_first(rng):
     p, order = np.array([0.6, 0.3, 0.5]), np.array([0, 2, 1])
     p2, order2 = det.match_stage(image, ref, (32, 32, 96, 96), boxes, p, order)
     assert order2[0] == 1 and p2[1] > 0.6
-    np.testing.assert_allclose(p2[[0, 2]], p[[0, 2]], atol=1e-9)  # the others match no more than the median
+    # The others match no more than the median: only their outlines' cosines move them.
+    shape = shape_similarities(shape_descriptor(ref, (32, 32, 96, 96)), image, boxes[[0, 2]])
+    z = np.log(p[[0, 2]] / (1 - p[[0, 2]])) + MATCH_FUSION.shape_weight * shape
+    np.testing.assert_allclose(p2[[0, 2]], 1 / (1 + np.exp(-z)), atol=1e-9)
     off = LiteDetector(match_check=0)
     p3, order3 = off.match_stage(image, ref, (32, 32, 96, 96), boxes, p, order)
     assert order3.tolist() == order.tolist() and p3.tolist() == p.tolist()

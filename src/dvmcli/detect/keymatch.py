@@ -10,7 +10,12 @@ times the longer side) at :data:`MATCH_SIZE` px, the XFeat network the detector
 already holds gives each crop its best :data:`MATCH_KEYPOINTS` keypoints (all
 crops in one batch), and the mutual nearest neighbours at a cosine of at least
 :data:`MATCH_SIMILARITY` between the reference's descriptors and a candidate's
-are counted. The count joins the candidate's score in a logistic fusion
+are counted. Beside the count, each crop's outline is compared with the
+reference's: :func:`shape_descriptor`, histograms of gradient orientation over a
+4 x 4 grid of a small grey crop (Dalal and Triggs' HOG, without blocks), tells a
+look-alike of the object's colour and texture from the object by its edges,
+which keypoints on a small or weakly textured object rarely see. The count and
+the descriptors' cosine join the candidate's score in a logistic fusion
 (:data:`MATCH_FUSION`), which re-ranks them.
 
 Frames: boxes ``(x0, y0, x1, y1)`` in pixels of the image given, origin at the
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from dvmcli.crop import crop_square
@@ -39,6 +45,8 @@ __all__ = [
     "fuse_matches",
     "match_counts",
     "mutual_count",
+    "shape_descriptor",
+    "shape_similarities",
 ]
 
 # Crop side, context and keypoints per crop, chosen on the temple composites and the tabletop
@@ -53,6 +61,11 @@ MATCH_SIMILARITY = 0.8  # cosine floor of a mutual nearest neighbour (0.7 and 0.
 # need 6.7 crops on the temple composites, 8.7 at 0.9, and found as many targets on them and on our
 # synth scenes; at 0.6 (6.0 crops) one composite in 60 was lost.
 DUPLICATE_IOU = 0.7
+# The shape descriptor's crop side, grid and orientation bins (unsigned, over 180 deg): on the temple
+# composites 4 x 4 cells found more targets than 1 x 1 or 2 x 2, and a context of 1.25 more than 1.0.
+SHAPE_SIZE = 64  # px
+SHAPE_CELLS = 4
+SHAPE_BINS = 9
 
 
 @dataclass(frozen=True)
@@ -69,6 +82,13 @@ class MatchFusion:
 
     weight: float = 1.5  # logit per 10 matches beyond the threshold
     median_factor: float = 2.0  # matches up to this times the candidates' median count raise nothing
+    # Logit per unit of the cosine between a candidate's and the reference's shape descriptors
+    # (:func:`shape_descriptor`; the candidates' cosines differ by about 0.05-0.2). 0: off. On five
+    # temple composite sets 0, 5, 7.5, 10 and 20 put the top box on the object in 0.620, 0.647, 0.650,
+    # 0.653 and 0.690 of the queries (mean), on 200 tabletop scenes in 0.525, 0.520, 0.525, 0.520 and
+    # 0.505, on 200 studio scenes in 0.805, 0.810, 0.805, 0.790 and 0.785: 7.5 is the most that
+    # costs the synth scenes nothing.
+    shape_weight: float = 7.5
 
 
 MATCH_FUSION = MatchFusion()
@@ -127,13 +147,49 @@ def match_counts(
     return np.array([0 if flat[i] else counts[int(j)] for i, j in enumerate(same)], np.int64)
 
 
-def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = MATCH_FUSION) -> np.ndarray:
-    """:class:`MatchFusion`'s probability ``(N,)`` from the candidates' scores ``(N,)`` in [0, 1]
-    and match counts ``(N,)``."""
+def shape_descriptor(image: np.ndarray, box, size: int = SHAPE_SIZE, cells: int = SHAPE_CELLS,
+                     bins: int = SHAPE_BINS, context: float = MATCH_CONTEXT) -> np.ndarray:  # fmt: skip
+    """``(cells * cells * bins,)`` unit vector: the square crop of ``box`` (``context`` times its
+    longer side, image px) at ``size`` px in grey, its Sobel gradients' unsigned orientations
+    binned over a ``cells`` x ``cells`` grid, weighted by magnitude, square-rooted (a Hellinger
+    kernel: a few strong edges do not drown the rest). All zeros for a crop without gradients."""
+    crop = crop_square(np.ascontiguousarray(image), box, size, context)[0]
+    grey = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)
+    angle = np.arctan2(gy, gx) % np.pi
+    b = np.minimum((angle * (bins / np.pi)).astype(np.int64), bins - 1)
+    cell = (np.arange(size) * cells // size).astype(np.int64)
+    index = (cell[:, None] * cells + cell[None, :]) * bins + b
+    hist = np.sqrt(
+        np.bincount(index.ravel(), weights=np.hypot(gx, gy).ravel(), minlength=cells * cells * bins)
+    )
+    norm = float(np.linalg.norm(hist))
+    return hist / norm if norm > 0 else hist
+
+
+def shape_similarities(reference: np.ndarray, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Cosines ``(B,)`` between the reference's :func:`shape_descriptor` ``(D,)`` and each box's
+    of ``boxes`` ``(B, 4)`` in ``image`` (0 for a box without area)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    flat = ~((boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]))
+    return np.array(
+        [
+            0.0 if f else float(shape_descriptor(image, b) @ reference)
+            for b, f in zip(boxes, flat, strict=True)
+        ]
+    )
+
+
+def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = MATCH_FUSION,
+                 shape: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """:class:`MatchFusion`'s probability ``(N,)`` from the candidates' scores ``(N,)`` in [0, 1],
+    match counts ``(N,)`` and, where given, their shape cosines ``(N,)`` (:func:`shape_similarities`)."""
     p = np.clip(np.asarray(score, np.float64), 1e-6, 1 - 1e-6)
     n = np.asarray(matches, np.float64)
     if not len(n):
         return p
     excess = np.maximum(0.0, n - fusion.median_factor * float(np.median(n))) / 10.0
     z = np.log(p) - np.log1p(-p) + fusion.weight * excess
+    if shape is not None:
+        z = z + fusion.shape_weight * np.asarray(shape, np.float64)
     return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))

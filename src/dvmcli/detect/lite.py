@@ -33,7 +33,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dvmcli.detect.base import DETECTORS, Detection
-from dvmcli.detect.keymatch import box_features, fuse_matches, match_counts
+from dvmcli.detect.keymatch import (
+    box_features,
+    fuse_matches,
+    match_counts,
+    shape_descriptor,
+    shape_similarities,
+)
 from dvmcli.detect.maps import (
     IN_CHANNELS,
     STRIDE,
@@ -317,6 +323,7 @@ class _Reference:
     scales: list[_RefScale] = field(default_factory=list)
     box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # the reference box, image px
     keypoints: Features | None = None  # the box's features for dvmcli.detect.keymatch, made on first use
+    shape: np.ndarray | None = None  # the box's dvmcli.detect.keymatch.shape_descriptor, made on first use
 
     @property
     def cells(self) -> torch.Tensor:
@@ -707,9 +714,12 @@ class LiteDetector:
         ref = self.reference_features(reference, reference_box)
         if ref.keypoints is None:
             ref.keypoints = box_features(self.extractor, reference, np.asarray([ref.box]))[0]
+        if ref.shape is None:
+            ref.shape = shape_descriptor(reference, ref.box)
         top = order[:k]
         p = p.copy()
-        p[top] = fuse_matches(p[top], match_counts(self.extractor, ref.keypoints, image, boxes[top]))
+        counts = match_counts(self.extractor, ref.keypoints, image, boxes[top])
+        p[top] = fuse_matches(p[top], counts, shape=shape_similarities(ref.shape, image, boxes[top]))
         return p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
 
     def _colour_proposals(self, work, out, like, boxes, obj):
