@@ -470,10 +470,6 @@ class LiteDetector:
         fg_px = cv2.resize(fg.numpy(), (work.shape[1], work.shape[0]), interpolation=cv2.INTER_LINEAR)
         desc = inp[0, :64]
         feats = np.zeros((len(boxes), len(RANK_FEATURES)))
-        # Per reference scale, every query cell's cosine to every reference cell, (M, h, w), and each
-        # query cell's best reference cell, (h * w,): computed once here, where a product per box
-        # (about 50 boxes, the whole image among them) took two thirds of this method's time.
-        scale_sims: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         if tgt is not None:
             t_heat = torch.sigmoid(tgt[0]).numpy()
             t_fg = cv2.resize(torch.sigmoid(tgt[5]).numpy(), (work.shape[1], work.shape[0]),
@@ -524,16 +520,11 @@ class LiteDetector:
                 pooled = pool_embedding(app[:, r0:r1, c0:c1], fr * (fr > 0.5) + 1e-4)
                 feats[n, 6] = float(pooled @ rs.embedding)
             if len(rs.cells):
-                if id(rs) not in scale_sims:
-                    sim = rs.cells @ desc.flatten(1)
-                    scale_sims[id(rs)] = (sim.view(-1, Hc, Wc), sim.argmax(0))
-                grid, nn_r = scale_sims[id(rs)]
-                region = grid[:, r0:r1, c0:c1]
-                best, nn_q = region.reshape(len(rs.cells), -1).max(1)  # each reference cell's best in the box
-                feats[n, 4] = float(best.mean())
-                cols = region.shape[2]
-                at = (r0 + nn_q // cols) * Wc + c0 + nn_q % cols  # ... as an index into the whole grid
-                mutual = (nn_r[at] == torch.arange(len(rs.cells))) & (best > 0.7)
+                sim = rs.cells @ cells  # (M, n)
+                feats[n, 4] = float(sim.max(1).values.mean())
+                nn_q = sim.argmax(1)
+                nn_r = sim.argmax(0)
+                mutual = (nn_r[nn_q] == torch.arange(len(rs.cells))) & (sim.max(1).values > 0.7)
                 feats[n, 5] = float(mutual.float().mean())
         return feats
 
