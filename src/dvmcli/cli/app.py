@@ -59,7 +59,8 @@ def estimation_options(f):
             "--match-check",
             type=click.IntRange(0),
             help="Lite detector: its best candidates re-ranked by keypoint matches to the reference box "
-            "(default 14; 0: off, faster but finds fewer objects).",
+            "and by their outlines' likeness to its outline (default 14; 0: off, faster but finds fewer "
+            "objects).",
         ),
         click.option(
             "--detect-ref",
