@@ -89,9 +89,12 @@ def test_fusion_adds_the_shape_cosine_to_the_logit():
     p, n = np.array([0.6, 0.4, 0.5]), np.array([10, 11, 12])
     shape = np.array([0.2, 0.5, 0.3])
     fused = fuse_matches(p, n, shape=shape)
-    z = np.log(p / (1 - p)) + MATCH_FUSION.shape_weight * shape
+    z = np.log(p / (1 - p)) + MATCH_FUSION.shape_weight * (shape - 0.3)  # beyond their median
     np.testing.assert_allclose(fused, 1 / (1 + np.exp(-z)), atol=1e-12)
     assert np.argmax(fused) == 1
+    assert fused[2] == pytest.approx(p[2])  # the median candidate keeps its score
+    # The same outline everywhere raises nothing: the scores stay calibrated.
+    np.testing.assert_allclose(fuse_matches(p, n, shape=np.full(3, 0.8)), p, atol=1e-12)
     np.testing.assert_allclose(fuse_matches(p, n, MatchFusion(shape_weight=0.0), shape=shape), p, atol=1e-12)
     np.testing.assert_allclose(fuse_matches(p, n), p, atol=1e-12)  # without shapes: the counts alone
 
@@ -149,8 +152,8 @@ def test_the_detectors_last_look_puts_the_matching_box_first(rng):
     p2, order2 = det.match_stage(image, ref, (32, 32, 96, 96), boxes, p, order)
     assert order2[0] == 1 and p2[1] > 0.6
     # The others match no more than the median: only their outlines' cosines move them.
-    shape = shape_similarities(shape_descriptor(ref, (32, 32, 96, 96)), image, boxes[[0, 2]])
-    z = np.log(p[[0, 2]] / (1 - p[[0, 2]])) + MATCH_FUSION.shape_weight * shape
+    shape = shape_similarities(shape_descriptor(ref, (32, 32, 96, 96)), image, boxes)
+    z = np.log(p[[0, 2]] / (1 - p[[0, 2]])) + MATCH_FUSION.shape_weight * (shape[[0, 2]] - np.median(shape))
     np.testing.assert_allclose(p2[[0, 2]], 1 / (1 + np.exp(-z)), atol=1e-9)
     off = LiteDetector(match_check=0)
     p3, order3 = off.match_stage(image, ref, (32, 32, 96, 96), boxes, p, order)

@@ -82,8 +82,10 @@ class MatchFusion:
 
     weight: float = 1.5  # logit per 10 matches beyond the threshold
     median_factor: float = 2.0  # matches up to this times the candidates' median count raise nothing
-    # Logit per unit of the cosine between a candidate's and the reference's shape descriptors
-    # (:func:`shape_descriptor`; the candidates' cosines differ by about 0.05-0.2). 0: off. On five
+    # Logit per unit of a candidate's shape cosine to the reference (:func:`shape_descriptor`) beyond
+    # the candidates' median cosine: the median, not zero, keeps the scores calibrated (the cosines
+    # run 0.5-0.9 on every candidate, and counted from zero they lifted every score to about 1, so the
+    # misdetection warning never fired); the candidates' order is the same either way. 0: off. On five
     # temple composite sets 0, 5, 7.5, 10 and 20 put the top box on the object in 0.620, 0.647, 0.650,
     # 0.653 and 0.690 of the queries (mean), on 200 tabletop scenes in 0.525, 0.520, 0.525, 0.520 and
     # 0.505, on 200 studio scenes in 0.805, 0.810, 0.805, 0.790 and 0.785: 7.5 is the most that
@@ -183,7 +185,8 @@ def shape_similarities(reference: np.ndarray, image: np.ndarray, boxes: np.ndarr
 def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = MATCH_FUSION,
                  shape: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """:class:`MatchFusion`'s probability ``(N,)`` from the candidates' scores ``(N,)`` in [0, 1],
-    match counts ``(N,)`` and, where given, their shape cosines ``(N,)`` (:func:`shape_similarities`)."""
+    match counts ``(N,)`` and, where given, their shape cosines ``(N,)`` (:func:`shape_similarities`;
+    each adds ``shape_weight`` times its excess over their median, which may be negative)."""
     p = np.clip(np.asarray(score, np.float64), 1e-6, 1 - 1e-6)
     n = np.asarray(matches, np.float64)
     if not len(n):
@@ -191,5 +194,6 @@ def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = M
     excess = np.maximum(0.0, n - fusion.median_factor * float(np.median(n))) / 10.0
     z = np.log(p) - np.log1p(-p) + fusion.weight * excess
     if shape is not None:
-        z = z + fusion.shape_weight * np.asarray(shape, np.float64)
+        cos = np.asarray(shape, np.float64)
+        z = z + fusion.shape_weight * (cos - float(np.median(cos)))
     return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
