@@ -4,7 +4,8 @@
 
 For each pair of a pairs file whose photos show the object on a dark background
 (temple: a plaster model on black cloth), the query's object is cut out (the
-pixels brighter than ``--threshold`` inside its box), scaled so that its longer
+pixels brighter than ``--threshold`` inside its box; with ``--masks``, the
+query's mask that `dvm synth` writes beside each view), scaled so that its longer
 side is ``--min-px`` to ``--max-px``, and pasted onto a 640x480 crop of a photo
 that ships in an installed wheel (scikit-image's and matplotlib's sample
 photos, blurred, recoloured), among distractors: patches of the other photos,
@@ -108,6 +109,11 @@ def main() -> None:
     ap.add_argument("--min-px", type=int, default=20)
     ap.add_argument("--max-px", type=int, default=150)
     ap.add_argument("--threshold", type=float, default=0.19, help="object pixels: brighter than this (0-1)")
+    ap.add_argument(
+        "--masks",
+        action="store_true",
+        help="object pixels: the query's mask (its pairs line's query_mask, as `dvm synth` writes)",
+    )
     ap.add_argument("--distractors", type=int, nargs=2, default=(4, 12), metavar=("MIN", "MAX"))
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -118,12 +124,23 @@ def main() -> None:
         json.loads(x)["id"]: json.loads(x) for x in (args.source / "gt.jsonl").read_text().splitlines() if x
     }
     (args.out / "images").mkdir(parents=True, exist_ok=True)
+    masks = {}
+    if args.masks:
+        for line in (args.source / "pairs.jsonl").read_text().splitlines():
+            if line.strip():
+                d = json.loads(line)
+                if d.get("query_mask"):
+                    masks[d["id"]] = args.source / d["query_mask"]
     pairs, gt_out = [], []
     for _, spec, _ in read_pairs(args.source / "pairs.jsonl"):
-        if isinstance(spec, Exception) or spec.bbox is None:
+        if isinstance(spec, Exception) or spec.bbox is None or (args.masks and spec.id not in masks):
             continue
         q = load_image(spec.query)
         crop, mask, (bx, by) = cut_out(q, spec.bbox, args.threshold)
+        if args.masks:
+            x0, y0 = bx, by
+            full = cv2.imread(str(masks[spec.id]), cv2.IMREAD_GRAYSCALE) > 127
+            mask = full[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]]
         ys, xs = np.nonzero(mask)
         if len(xs) < 50:
             continue

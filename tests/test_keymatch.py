@@ -11,6 +11,7 @@ from dvmcli.detect.keymatch import (
     SHAPE_BINS,
     SHAPE_CELLS,
     MatchFusion,
+    consistent_count,
     fuse_matches,
     match_counts,
     mutual_count,
@@ -41,19 +42,48 @@ def test_mutual_count_by_hand():
     assert mutual_count(d0, _feats(torch.zeros(0, 4))) == 0
 
 
-def test_fusion_raises_only_a_clear_winner():
+def _points(xy: np.ndarray, desc: torch.Tensor) -> Features:
+    return Features(np.asarray(xy, np.float64), desc, np.ones(len(desc), np.float32), (256, 256), "test")
+
+
+def test_consistent_count_keeps_the_matches_one_affine_map_explains():
+    rng = np.random.default_rng(3)
+    n = 40
+    gen = torch.Generator().manual_seed(0)
+    desc = torch.nn.functional.normalize(torch.randn(n, 16, generator=gen), dim=1)
+    xy = rng.uniform(20, 230, size=(n, 2))
+    A = np.array([[0.8, 0.3, 12.0], [-0.2, 1.1, -5.0]])
+    moved = xy @ A[:, :2].T + A[:, 2]
+    assert consistent_count(_points(xy, desc), _points(moved, desc)) == n  # every match fits
+    scattered = moved.copy()
+    scattered[:15] = rng.uniform(20, 230, size=(15, 2))  # far from where the map puts them
+    far = np.linalg.norm(scattered[:15] - moved[:15], axis=1) > 8.0
+    got = consistent_count(_points(xy, desc), _points(scattered, desc))
+    assert got == n - int(far.sum())
+    assert got == consistent_count(_points(xy, desc), _points(scattered, desc))  # seeded: repeatable
+    # Random layouts: a handful by chance at most, though every descriptor matches.
+    assert consistent_count(_points(xy, desc), _points(rng.uniform(20, 230, size=(n, 2)), desc)) < 10
+    assert consistent_count(_points(xy[:3], desc[:3]), _points(moved[:3], desc[:3])) == 0  # too few
+    assert consistent_count(_points(xy, desc), _points(np.zeros((0, 2)), desc[:0])) == 0
+
+
+def test_fusion_raises_only_counts_beyond_the_median():
     p = np.array([0.6, 0.4, 0.5, 0.3])
-    alike = fuse_matches(p, np.array([20, 22, 18, 21]))
-    np.testing.assert_allclose(alike, p, atol=1e-9)  # none matches beyond twice the median
-    clear = fuse_matches(p, np.array([10, 60, 12, 9]))
+    alike = fuse_matches(p, np.array([20, 20, 18, 20]))
+    np.testing.assert_allclose(alike, p, atol=1e-9)  # none matches beyond the median
+    clear = fuse_matches(p, np.array([10, 60, 10, 9]))
     np.testing.assert_allclose(clear[[0, 2, 3]], p[[0, 2, 3]], atol=1e-9)
-    # 60 - 2 * 11 = 38 matches beyond: 1.5 * 3.8 logits on top of logit(0.4)
-    z = np.log(0.4 / 0.6) + MATCH_FUSION.weight * 3.8
+    # 60 - 1 * 10 = 50 matches beyond: 1.5 * 5 logits on top of logit(0.4)
+    assert MATCH_FUSION.median_factor == 1.0
+    z = np.log(0.4 / 0.6) + MATCH_FUSION.weight * 5.0
     assert clear[1] == pytest.approx(1 / (1 + np.exp(-z)))
     assert np.argmax(clear) == 1
-    more = fuse_matches(p, np.array([10, 80, 12, 9]))
+    more = fuse_matches(p, np.array([10, 80, 10, 9]))
     assert more[1] > clear[1]
-    off = fuse_matches(p, np.array([10, 60, 12, 9]), MatchFusion(weight=0.0))
+    # With the factor at 2, 60 - 2 * 10 = 40 beyond.
+    twice = fuse_matches(p, np.array([10, 60, 10, 9]), MatchFusion(median_factor=2.0))
+    assert twice[1] == pytest.approx(1 / (1 + np.exp(-(np.log(0.4 / 0.6) + MATCH_FUSION.weight * 4.0))))
+    off = fuse_matches(p, np.array([10, 60, 10, 9]), MatchFusion(weight=0.0))
     np.testing.assert_allclose(off, p, atol=1e-9)
     assert fuse_matches(np.zeros(0), np.zeros(0)).shape == (0,)
 
@@ -86,7 +116,7 @@ def test_shape_descriptor_is_a_unit_histogram_of_edge_orientations():
 
 
 def test_fusion_adds_the_shape_cosine_to_the_logit():
-    p, n = np.array([0.6, 0.4, 0.5]), np.array([10, 11, 12])
+    p, n = np.array([0.6, 0.4, 0.5]), np.array([12, 11, 12])  # none beyond the median
     shape = np.array([0.2, 0.5, 0.3])
     fused = fuse_matches(p, n, shape=shape)
     z = np.log(p / (1 - p)) + MATCH_FUSION.shape_weight * (shape - 0.3)  # beyond their median

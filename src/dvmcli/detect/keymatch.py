@@ -10,11 +10,13 @@ times the longer side) at :data:`MATCH_SIZE` px, the XFeat network the detector
 already holds gives each crop its best :data:`MATCH_KEYPOINTS` keypoints (all
 crops in one batch), and the mutual nearest neighbours at a cosine of at least
 :data:`MATCH_SIMILARITY` between the reference's descriptors and a candidate's
-are counted. Beside the count, each crop's outline is compared with the
-reference's: :func:`shape_descriptor`, histograms of gradient orientation over a
-4 x 4 grid of a small grey crop (Dalal and Triggs' HOG, without blocks), tells a
-look-alike of the object's colour and texture from the object by its edges,
-which keypoints on a small or weakly textured object rarely see. The count and
+that one 2D affine map explains (RANSAC, :data:`MATCH_INLIER_PX`) are counted:
+a look-alike's matches scatter, the object's keep their layout. Beside the count,
+each crop's outline is compared with the reference's: :func:`shape_descriptor`,
+histograms of gradient orientation over a 4 x 4 grid of a small grey crop (Dalal
+and Triggs' HOG, without blocks), tells a look-alike of the object's colour and
+texture from the object by its edges, which keypoints on a small or weakly
+textured object rarely see. The count and
 the descriptors' cosine join the candidate's score in a logistic fusion
 (:data:`MATCH_FUSION`), which re-ranks them.
 
@@ -37,11 +39,13 @@ from dvmcli.features.matchers import MutualNearestNeighbour
 __all__ = [
     "MATCH_CONTEXT",
     "MATCH_FUSION",
+    "MATCH_INLIER_PX",
     "MATCH_KEYPOINTS",
     "MATCH_SIMILARITY",
     "MATCH_SIZE",
     "MatchFusion",
     "box_features",
+    "consistent_count",
     "fuse_matches",
     "match_counts",
     "mutual_count",
@@ -56,6 +60,12 @@ MATCH_SIZE = 256  # px
 MATCH_CONTEXT = 1.25  # crop side / the box's longer side: a rim of background, as the reference has
 MATCH_KEYPOINTS = 256
 MATCH_SIMILARITY = 0.8  # cosine floor of a mutual nearest neighbour (0.7 and 0.85 ranked no better)
+# RANSAC's inlier distance for the affine map between the reference's crop and a candidate's, px of
+# the MATCH_SIZE crops (about 4% of the object's side there). Counting the matches an affine map
+# explains instead of all mutual matches put the top box on the object in more of the temple
+# composites (docs/results.md, "Matches that keep their layout"); a similarity (4 degrees of
+# freedom), a homography and a fundamental matrix were no better.
+MATCH_INLIER_PX = 8.0
 # A candidate overlapping an earlier one more than this shares its count instead of a crop of its own
 # (the ten reported candidates hold near-copies: a proposal and its refined box). At 0.7 the ten
 # need 6.7 crops on the temple composites, 8.7 at 0.9, and found as many targets on them and on our
@@ -71,17 +81,22 @@ SHAPE_BINS = 9
 @dataclass(frozen=True)
 class MatchFusion:
     """How a candidate's keypoint matches raise its score: ``sigmoid(logit(score) + weight *
-    max(0, matches - median_factor * median) / 10)``, the median over the candidates checked.
+    max(0, matches - median_factor * median) / 10)``, the median over the candidates checked
+    (matches: those that keep their layout, :func:`consistent_count`).
 
-    Only matches well beyond the other candidates' count: a candidate that matches the reference
-    clearly more than the rest of the scene. On our synth scenes a third of the distractors wear a
+    Only matches beyond the other candidates' count: a candidate that matches the reference
+    more than the rest of the scene. On our synth scenes a third of the distractors wear a
     target's very texture, so many candidates match it alike and the median absorbs them; a plain
     weight on the count (or its log) there cost the studio scenes 0.03-0.08 of their hit rate for
     at most two more composites in 60 (docs/results.md, "Keypoint matches to the reference").
     """
 
     weight: float = 1.5  # logit per 10 matches beyond the threshold
-    median_factor: float = 2.0  # matches up to this times the candidates' median count raise nothing
+    # Matches up to this times the candidates' median count raise nothing. Counting all mutual
+    # matches it was 2 (a look-alike's random matches lifted the median); the affine inliers of
+    # look-alikes are few, and 1 found the most targets on the temple composites without costing
+    # the synth scenes (docs/results.md, "Matches that keep their layout").
+    median_factor: float = 1.0
     # Logit per unit of a candidate's shape cosine to the reference (:func:`shape_descriptor`) beyond
     # the candidates' median cosine: the median, not zero, keeps the scores calibrated (the cosines
     # run 0.5-0.9 on every candidate, and counted from zero they lifted every score to about 1, so the
@@ -121,6 +136,20 @@ def mutual_count(f0: Features, f1: Features, min_similarity: float = MATCH_SIMIL
     return len(MutualNearestNeighbour(ratio=1.0, min_similarity=min_similarity)(f0, f1))
 
 
+def consistent_count(f0: Features, f1: Features, min_similarity: float = MATCH_SIMILARITY,
+                     inlier_px: float = MATCH_INLIER_PX) -> int:  # fmt: skip
+    """The :func:`mutual_count` matches that one 2D affine map from ``f0``'s keypoints to ``f1``'s
+    explains within ``inlier_px`` (OpenCV's RANSAC, which seeds its own generator: the same
+    inputs give the same count). Fewer than 4 matches count 0: three fix any affine map."""
+    m = MutualNearestNeighbour(ratio=1.0, min_similarity=min_similarity)(f0, f1)
+    if len(m) < 4:
+        return 0
+    a = np.ascontiguousarray(f0.keypoints[m.idx0], np.float32)
+    b = np.ascontiguousarray(f1.keypoints[m.idx1], np.float32)
+    _, inliers = cv2.estimateAffine2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=float(inlier_px))
+    return 0 if inliers is None else int(inliers.sum())
+
+
 def match_counts(
     extractor,
     reference: Features,
@@ -128,9 +157,9 @@ def match_counts(
     boxes: np.ndarray,
     duplicate_iou: float = DUPLICATE_IOU,
 ) -> np.ndarray:
-    """Mutual matches ``(B,)`` between the reference's features and each box of ``boxes``
-    ``(B, 4)`` (a box overlapping an earlier one more than ``duplicate_iou`` takes its count;
-    a box without area, 0)."""
+    """Matches ``(B,)`` between the reference's features and each box of ``boxes`` ``(B, 4)`` that
+    keep their layout (:func:`consistent_count`; a box overlapping an earlier one more than
+    ``duplicate_iou`` takes its count; a box without area, 0)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     own: list[int] = []  # indices of the boxes cropped
     same = np.arange(len(boxes))
@@ -145,7 +174,7 @@ def match_counts(
         else:
             own.append(i)
     feats = box_features(extractor, image, boxes[own])
-    counts = dict(zip(own, (mutual_count(reference, f) for f in feats), strict=True))
+    counts = dict(zip(own, (consistent_count(reference, f) for f in feats), strict=True))
     return np.array([0 if flat[i] else counts[int(j)] for i, j in enumerate(same)], np.int64)
 
 
