@@ -11,6 +11,7 @@ from dvmcli.detect.keymatch import (
     SHAPE_BINS,
     SHAPE_CELLS,
     MatchFusion,
+    calibrate,
     consistent_count,
     fuse_matches,
     match_counts,
@@ -115,6 +116,18 @@ def test_shape_descriptor_is_a_unit_histogram_of_edge_orientations():
     assert sims[0] == pytest.approx(1.0) and sims[1] == 0.0 and sims[2] < 0.9
 
 
+def test_calibration_rescales_the_logit_and_keeps_the_order():
+    p = np.array([0.9, 0.5, 0.2, 0.99])
+    q = calibrate(p)
+    z = MATCH_FUSION.calibration_scale * np.log(p / (1 - p)) + MATCH_FUSION.calibration_bias
+    np.testing.assert_allclose(q, 1 / (1 + np.exp(-z)), atol=1e-12)
+    assert np.argsort(q).tolist() == np.argsort(p).tolist()
+    assert q[0] < p[0] and q[3] < p[3]  # the fused scores ran high: confident ones come down
+    same = MatchFusion(calibration_scale=1.0, calibration_bias=0.0)
+    np.testing.assert_allclose(calibrate(p, same), p, atol=1e-9)
+    assert calibrate(np.zeros(0)).shape == (0,)
+
+
 def test_fusion_adds_the_shape_cosine_to_the_logit():
     p, n = np.array([0.6, 0.4, 0.5]), np.array([12, 11, 12])  # none beyond the median
     shape = np.array([0.2, 0.5, 0.3])
@@ -184,7 +197,7 @@ def test_the_detectors_last_look_puts_the_matching_box_first(rng):
     # The others match no more than the median: only their outlines' cosines move them.
     shape = shape_similarities(shape_descriptor(ref, (32, 32, 96, 96)), image, boxes)
     z = np.log(p[[0, 2]] / (1 - p[[0, 2]])) + MATCH_FUSION.shape_weight * (shape[[0, 2]] - np.median(shape))
-    np.testing.assert_allclose(p2[[0, 2]], 1 / (1 + np.exp(-z)), atol=1e-9)
+    np.testing.assert_allclose(p2[[0, 2]], calibrate(1 / (1 + np.exp(-z))), atol=1e-9)
     off = LiteDetector(match_check=0)
     p3, order3 = off.match_stage(image, ref, (32, 32, 96, 96), boxes, p, order)
     assert order3.tolist() == order.tolist() and p3.tolist() == p.tolist()

@@ -45,6 +45,7 @@ __all__ = [
     "MATCH_SIZE",
     "MatchFusion",
     "box_features",
+    "calibrate",
     "consistent_count",
     "fuse_matches",
     "match_counts",
@@ -106,6 +107,15 @@ class MatchFusion:
     # 0.505, on 200 studio scenes in 0.805, 0.810, 0.805, 0.790 and 0.785: 7.5 is the most that
     # costs the synth scenes nothing.
     shape_weight: float = 7.5
+    # The last step, :func:`calibrate`: every candidate's probability becomes ``sigmoid(scale *
+    # logit(p) + bias)``, a logistic fit of the top box's hit (IoU >= 0.5) on its fused logit over
+    # held-out scenes (300 composites of training-split objects pasted into photos like the temple
+    # composites, 200 tabletop and 200 studio scenes of the training split). The fused scores ran
+    # high: on the temple composites a mean top score of 0.84-0.91 against a hit rate of 0.63-0.68,
+    # so the misdetection warning (below 0.5) fired on 0-0.21 of the misses; calibrated, on
+    # 0.11-0.32 of them (and on 0-0.07 of the hits). The order, and so every hit, is unchanged.
+    calibration_scale: float = 0.684
+    calibration_bias: float = -0.325
 
 
 MATCH_FUSION = MatchFusion()
@@ -225,4 +235,12 @@ def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = M
     if shape is not None:
         cos = np.asarray(shape, np.float64)
         z = z + fusion.shape_weight * (cos - float(np.median(cos)))
+    return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
+
+
+def calibrate(score: np.ndarray, fusion: MatchFusion = MATCH_FUSION) -> np.ndarray:
+    """``(N,)`` probabilities: ``sigmoid(calibration_scale * logit(score) + calibration_bias)`` of
+    ``score`` ``(N,)`` in [0, 1] (:class:`MatchFusion`); monotone, so the order stays."""
+    p = np.clip(np.asarray(score, np.float64), 1e-6, 1 - 1e-6)
+    z = fusion.calibration_scale * (np.log(p) - np.log1p(-p)) + fusion.calibration_bias
     return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from dvmcli.detect.base import DETECTORS, Detection
 from dvmcli.detect.keymatch import (
     box_features,
+    calibrate,
     fuse_matches,
     match_counts,
     shape_descriptor,
@@ -698,7 +699,8 @@ class LiteDetector:
                     p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """The best ``LiteConfig.match_check`` candidates re-scored by their keypoint matches to the
         reference (:mod:`dvmcli.detect.keymatch`). Returns the probabilities ``(N,)`` with those
-        fused and the new order: the re-scored ones first, then the rest as before."""
+        fused, all of them calibrated (:func:`~dvmcli.detect.keymatch.calibrate`), and the new
+        order: the re-scored ones first, then the rest as before."""
         k = min(self.config.match_check, len(order))
         if not k:
             return p, order
@@ -711,7 +713,8 @@ class LiteDetector:
         p = p.copy()
         counts = match_counts(self.extractor, ref.keypoints, image, boxes[top])
         p[top] = fuse_matches(p[top], counts, shape=shape_similarities(ref.shape, image, boxes[top]))
-        return p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
+        # Calibrated once for every candidate (monotone): the reported scores keep one scale.
+        return calibrate(p), np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
 
     def _colour_proposals(self, work, out, like, boxes, obj):
         n, _, stats, _ = cv2.connectedComponentsWithStats((like > 0.5).astype(np.uint8), connectivity=8)
