@@ -174,7 +174,8 @@ def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path)
     state["fuse.w"], state["fuse.b"] = torch.tensor([1.0, 0.0]), torch.tensor(0.0)
     refiner, fusion = refine_parts(state)
     assert isinstance(refiner, RefineHead) and set(fusion) == {"w", "b"}
-    det = _refining_detector(tiny_det, refiner, fusion, second_stage=3)
+    # The last look off: it would re-rank (and calibrate) the refined boxes among unrefined ones.
+    det = _refining_detector(tiny_det, refiner, fusion, second_stage=3, match_check=0)
     d = det(img, reference=ref_img, reference_box=ref_box)
     want = _shifted(boxes[order[:3]], 0.05, img.shape[1])
     # The three refined boxes lead the proposals; the fusion weighs the first stage alone here.
@@ -185,7 +186,7 @@ def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path)
     np.testing.assert_allclose([q["score"] for q in d.proposals[:3]], p[order[:3]][k], rtol=1e-6)
     assert [q["xyxy"] for q in d.proposals[3:]] == [list(b) for b in boxes[order[3 : len(d.proposals)]]]
     # Off: the first stage's answer.
-    off = _refining_detector(tiny_det, refiner, fusion, second_stage=0)
+    off = _refining_detector(tiny_det, refiner, fusion, second_stage=0, match_check=0)
     assert off(img, reference=ref_img, reference_box=ref_box).xyxy == plain.xyxy
     # Weights files carry it: refine. and fuse. keys, loaded with the rest.
     path = tmp_path / "det.safetensors"

@@ -139,9 +139,10 @@ class LiteConfig:
     ranking: str = "both"  # "both", "prompt" (objectness + colour) or "reference" (its features only)
     min_score: float = 0.05  # below this ranking probability: no detection, the whole image is used
     # Below this bbox.score a warning says the object may be misdetected. The score is a probability
-    # that the box is on the object (the rankers' and the fusion's logistic outputs, fitted on
-    # held-out scenes), so below 0.5 a miss is likelier than a hit; the estimate's confidence is
-    # multiplied by it too (Detection.calibrated).
+    # that the box is on the object (the rankers' and the fusions' logistic outputs, the last look's
+    # calibrated: dvmcli.detect.keymatch.calibrate; all fitted on held-out scenes), so below 0.5 a
+    # miss is likelier than a hit; the estimate's confidence is multiplied by it too
+    # (Detection.calibrated).
     unsure_score: float = 0.5
     keep: int = 10  # proposals reported in the result (best first)
     threads: int | None = None  # torch threads; None leaves torch's setting
