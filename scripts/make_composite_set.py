@@ -139,8 +139,10 @@ def main() -> None:
         crop, mask, (bx, by) = cut_out(q, spec.bbox, args.threshold)
         if args.masks:
             x0, y0 = bx, by
-            full = cv2.imread(str(masks[spec.id]), cv2.IMREAD_GRAYSCALE) > 127
-            mask = full[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]]
+            full = cv2.imread(str(masks[spec.id]), cv2.IMREAD_GRAYSCALE)
+            if full is None:
+                raise SystemExit(f"cannot read the query mask {masks[spec.id]} of pair {spec.id}")
+            mask = full[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]] > 127
         ys, xs = np.nonzero(mask)
         if len(xs) < 50:
             continue

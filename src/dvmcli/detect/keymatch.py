@@ -16,9 +16,9 @@ each crop's outline is compared with the reference's: :func:`shape_descriptor`,
 histograms of gradient orientation over a 4 x 4 grid of a small grey crop (Dalal
 and Triggs' HOG, without blocks), tells a look-alike of the object's colour and
 texture from the object by its edges, which keypoints on a small or weakly
-textured object rarely see. The count and
-the descriptors' cosine join the candidate's score in a logistic fusion
-(:data:`MATCH_FUSION`), which re-ranks them.
+textured object rarely see. The count and the descriptors' cosine join the
+candidate's score in a logistic fusion (:data:`MATCH_FUSION`), which re-ranks
+them; :func:`calibrate` then maps every score to the probability of a hit.
 
 Frames: boxes ``(x0, y0, x1, y1)`` in pixels of the image given, origin at the
 top-left corner of the top-left pixel.
