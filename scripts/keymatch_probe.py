@@ -6,8 +6,10 @@
     python scripts/keymatch_probe.py cands.jsonl SET/gt.jsonl [--limit N] [--save counts.json]
 
 For every pair, each of ``bbox.proposals`` (the ten candidates) and the reference box are cut out
-as :mod:`dvmcli.detect.keymatch` does, their mutual XFeat matches counted, and the candidates
-re-ranked by each fusion rule; prints the hit rate of the top box (IoU >= 0.5) for each.
+as :mod:`dvmcli.detect.keymatch` does, their XFeat matches counted (those one affine map
+explains, :func:`~dvmcli.detect.keymatch.match_counts`), and the candidates re-ranked by each
+fusion rule (the keypoint count alone: no outlines, no calibration); prints the hit rate of the
+top box (IoU >= 0.5) for each.
 """
 
 from __future__ import annotations
@@ -36,8 +38,9 @@ RULES = {
     "matches / 10, w = 1.5": lambda p, n: _logit(p) + 1.5 * n / 10,
     "matches / 10, w = 2": lambda p, n: _logit(p) + 2 * n / 10,
     "log(1 + matches), w = 1.5": lambda p, n: _logit(p) + 1.5 * np.log1p(n),
-    "beyond 2x median, w = 1.5 (default)": lambda p, n: fuse_matches(p, n),
-    "beyond 2x median, w = 2": lambda p, n: fuse_matches(p, n, MatchFusion(weight=2.0)),
+    "beyond the median, w = 1.5 (default)": lambda p, n: fuse_matches(p, n),
+    "beyond 2x median, w = 1.5": lambda p, n: fuse_matches(p, n, MatchFusion(median_factor=2.0)),
+    "beyond 2x median, w = 2": lambda p, n: fuse_matches(p, n, MatchFusion(weight=2.0, median_factor=2.0)),
     "beyond 3x median, w = 2": lambda p, n: fuse_matches(p, n, MatchFusion(weight=2.0, median_factor=3.0)),
 }
 

@@ -1,0 +1,176 @@
+"""Record every candidate the lite detector weighs per query, then replay its last two stages under
+other rules, without running the networks again.
+
+    python scripts/detector_pools.py record SET/pairs.jsonl SET/gt.jsonl pool.jsonl [--limit N]
+    python scripts/detector_pools.py replay pool.jsonl [pool2.jsonl ...]
+
+``record`` runs the first stage on each query (its reference box given, the query box not), then
+refines *every* proposal (the second stage's head, its on-target probability and the verifier's
+cosine), and cuts out the best 20 refined boxes by the first stage's order for the last look: their
+mutual XFeat matches to the reference box, those one affine map explains at several cosine floors
+and inlier distances, and their outline cosines. One JSON line a query, with every box's IoU with
+the true box.
+
+``replay`` re-runs the second stage and the last look on those records as
+:class:`~dvmcli.detect.lite.LiteDetector` does (its fusion, :func:`~dvmcli.detect.keymatch.fuse_matches`,
+:func:`~dvmcli.detect.keymatch.calibrate`) under the rules of ``RULES`` and prints, per file, the
+top box's hit rate (IoU >= 0.5), recall@10 and the share of misses and of hits whose calibrated
+score is below 0.5. The default rule reproduces the detector's choice up to the check's shared
+crops (a candidate overlapping another at IoU > 0.7 shares its count there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from dvmcli.detect import get_detector
+from dvmcli.detect.keymatch import (
+    MATCH_FUSION,
+    box_features,
+    calibrate,
+    fuse_matches,
+    shape_descriptor,
+    shape_similarities,
+)
+from dvmcli.detect.refine import fuse, refine
+from dvmcli.detect.verify import verify_similarity
+from dvmcli.eval.metrics import box_iou
+from dvmcli.features.matchers import MutualNearestNeighbour
+from dvmcli.io.images import load_image
+from dvmcli.io.pairs import read_pairs
+
+CHECKED = 20  # refined boxes whose matches are recorded (the detector refines 20 and checks 14)
+FLOORS = (0.6, 0.7, 0.8)  # cosine floors of the mutual matches recorded
+INLIER_PX = (4.0, 8.0, 12.0)  # RANSAC inlier distances recorded, px of the 256 px crops
+
+
+def _affine_inliers(a: np.ndarray, b: np.ndarray, px: float) -> int:
+    if len(a) < 4:
+        return 0
+    _, inl = cv2.estimateAffine2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=px)
+    return 0 if inl is None else int(inl.sum())
+
+
+def record(args) -> None:
+    torch.set_num_threads(args.threads)
+    gt = {}
+    for line in args.gt.read_text().splitlines():
+        if line.strip():
+            row = json.loads(line)
+            gt[row["id"]] = row
+    det = get_detector("lite")
+    with args.out.open("w") as out:
+        for n, (_, spec, _) in enumerate(read_pairs(args.pairs)):
+            if args.limit and n >= args.limit:
+                break
+            if isinstance(spec, Exception) or spec.id not in gt or spec.ref_bbox is None:
+                continue
+            query, ref_img = load_image(spec.query), load_image(spec.ref)
+            truth = gt[spec.id]["bbox"]
+            boxes, feats, _ = det.proposals(query, spec.prompt, ref_img, spec.ref_bbox)
+            if not len(boxes):
+                continue
+            p1 = det.rank(feats, det.config.ranking)
+            ref = det.reference_features(ref_img, spec.ref_bbox)
+            refined, p_on = refine(det, det.refiner, query, boxes, ref, det.config.second_stage_passes)
+            sim = verify_similarity(det.verifier, ref_img, spec.ref_bbox, query, refined)
+            top = np.argsort(-p1, kind="stable")[:CHECKED]
+            top = top[(refined[top, 2] > refined[top, 0]) & (refined[top, 3] > refined[top, 1])]
+            ref_kp = box_features(det.extractor, ref_img, np.asarray([ref.box]))[0]
+            matches = {}
+            for i, f in zip(top, box_features(det.extractor, query, refined[top]), strict=True):
+                row = {}
+                for floor in FLOORS:
+                    m = MutualNearestNeighbour(ratio=1.0, min_similarity=floor)(ref_kp, f)
+                    a = np.ascontiguousarray(ref_kp.keypoints[m.idx0], np.float32)
+                    b = np.ascontiguousarray(f.keypoints[m.idx1], np.float32)
+                    row[f"mutual@{floor}"] = len(m)
+                    for px in INLIER_PX:
+                        row[f"affine@{floor}/{px}"] = _affine_inliers(a, b, px)
+                matches[int(i)] = row
+            shape = shape_similarities(shape_descriptor(ref_img, ref.box), query, refined)
+            rec = {
+                "id": spec.id, "p1": p1.tolist(), "p_on": p_on.tolist(),
+                "sim": None if sim is None else np.asarray(sim).tolist(), "shape": shape.tolist(),
+                "iou": [box_iou(b, truth) for b in boxes],
+                "iou_refined": [box_iou(b, truth) for b in refined],
+                "matches": {str(k): v for k, v in matches.items()},
+                "occlusion": gt[spec.id].get("occlusion"),
+            }  # fmt: skip
+            out.write(json.dumps(rec) + "\n")
+            if n % 20 == 0:
+                print(f"{n} queries", flush=True)
+
+
+# name -> (count recorded, MatchFusion overrides, candidates refined, candidates checked)
+RULES = {
+    "all mutual matches beyond 2x median": ("mutual@0.8", {"median_factor": 2.0}, 20, 14),
+    "affine inliers beyond the median (default)": ("affine@0.8/8.0", {}, 20, 14),
+    "the same, 3 logits per 10": ("affine@0.8/8.0", {"weight": 3.0}, 20, 14),
+    "the same, floor 0.6": ("affine@0.6/8.0", {}, 20, 14),
+    "the same, 12 px": ("affine@0.8/12.0", {}, 20, 14),
+    "the same, 20 checked": ("affine@0.8/8.0", {}, 20, 20),
+    "the same, no outlines": ("affine@0.8/8.0", {"shape_weight": 0.0}, 20, 14),
+}
+
+
+def replay_one(rec: dict, fusion_state: dict, count: str, overrides: dict, k_refine: int, k_check: int):
+    """(hit, recall@10, calibrated top score) of one record under one rule."""
+    p1 = np.asarray(rec["p1"])
+    p_on, sim = np.asarray(rec["p_on"]), None if rec["sim"] is None else np.asarray(rec["sim"])
+    order = np.argsort(-p1, kind="stable")
+    top = order[:k_refine]
+    p = p1.copy()
+    p[top] = fuse(fusion_state, p1[top], p_on[top], None if sim is None else sim[top])
+    order = np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k_refine:]])
+    refined = np.zeros(len(p1), bool)
+    refined[top] = True
+    iou = np.where(refined, rec["iou_refined"], rec["iou"])
+    check = order[: min(k_check, len(order))]
+    counts = np.array([rec["matches"].get(str(int(i)), {}).get(count, 0) for i in check], np.float64)
+    fusion = replace(MATCH_FUSION, **overrides)
+    p[check] = fuse_matches(p[check], counts, fusion, shape=np.asarray(rec["shape"])[check])
+    p = calibrate(p, fusion)
+    order = np.concatenate([check[np.argsort(-p[check], kind="stable")], order[len(check) :]])
+    return iou[order[0]] >= 0.5, bool((iou[order[:10]] >= 0.5).any()), float(p[order[0]])
+
+
+def replay(args) -> None:
+    fusion_state = get_detector("lite").fusion
+    pools = {f: [json.loads(x) for x in f.read_text().splitlines() if x.strip()] for f in args.pools}
+    for f, recs in pools.items():
+        print(f"{f} ({len(recs)} queries): hit rate / recall@10 / misses below 0.5 / hits below 0.5")
+        for name, (count, overrides, k_refine, k_check) in RULES.items():
+            rows = [replay_one(r, fusion_state, count, overrides, k_refine, k_check) for r in recs]
+            hit = np.array([h for h, _, _ in rows])
+            low = np.array([s < 0.5 for _, _, s in rows])
+            r10 = np.mean([r for _, r, _ in rows])
+            miss_low = low[~hit].mean() if (~hit).any() else float("nan")
+            hit_low = low[hit].mean() if hit.any() else float("nan")
+            print(f"  {name:44s} {hit.mean():.3f} / {r10:.3f} / {miss_low:.2f} / {hit_low:.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    rec = sub.add_parser("record", help="record every candidate of each query")
+    rec.add_argument("pairs", type=Path)
+    rec.add_argument("gt", type=Path, help="ground truth JSONL with the query's bbox")
+    rec.add_argument("out", type=Path, help="the records, JSONL")
+    rec.add_argument("--limit", type=int, default=None, help="the first this many pairs")
+    rec.add_argument("--threads", type=int, default=1)
+    rep = sub.add_parser("replay", help="replay the last stages under each rule")
+    rep.add_argument("pools", type=Path, nargs="+")
+    args = ap.parse_args()
+    record(args) if args.command == "record" else replay(args)
+
+
+if __name__ == "__main__":
+    main()
