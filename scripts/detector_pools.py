@@ -6,10 +6,10 @@ other rules, without running the networks again.
 
 ``record`` runs the first stage on each query (its reference box given, the query box not), then
 refines *every* proposal (the second stage's head, its on-target probability and the verifier's
-cosine), and cuts out the best 20 refined boxes by the first stage's order for the last look: their
-mutual XFeat matches to the reference box, those one affine map explains at several cosine floors
-and inlier distances, and their outline cosines. One JSON line a query, with every box's IoU with
-the true box.
+cosine), and cuts out the best 20 refined boxes by the first stage's order (``--checked``) for the
+last look: their mutual XFeat matches to the reference box and those one affine map explains, at
+several cosine floors and inlier distances. Also the outline cosine of every box, as proposed and
+as refined, and every box's IoU with the true box; one JSON line a query.
 
 ``replay`` re-runs the second stage and the last look on those records as
 :class:`~dvmcli.detect.lite.LiteDetector` does (its fusion, :func:`~dvmcli.detect.keymatch.fuse_matches`,
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -81,7 +81,7 @@ def record(args) -> None:
             ref = det.reference_features(ref_img, spec.ref_bbox)
             refined, p_on = refine(det, det.refiner, query, boxes, ref, det.config.second_stage_passes)
             sim = verify_similarity(det.verifier, ref_img, spec.ref_bbox, query, refined)
-            top = np.argsort(-p1, kind="stable")[:CHECKED]
+            top = np.argsort(-p1, kind="stable")[: args.checked or None]
             top = top[(refined[top, 2] > refined[top, 0]) & (refined[top, 3] > refined[top, 1])]
             ref_kp = box_features(det.extractor, ref_img, np.asarray([ref.box]))[0]
             matches = {}
@@ -95,10 +95,12 @@ def record(args) -> None:
                     for px in INLIER_PX:
                         row[f"affine@{floor}/{px}"] = _affine_inliers(a, b, px)
                 matches[int(i)] = row
-            shape = shape_similarities(shape_descriptor(ref_img, ref.box), query, refined)
+            ref_shape = shape_descriptor(ref_img, ref.box)
+            shape = shape_similarities(ref_shape, query, refined)
             rec = {
                 "id": spec.id, "p1": p1.tolist(), "p_on": p_on.tolist(),
                 "sim": None if sim is None else np.asarray(sim).tolist(), "shape": shape.tolist(),
+                "shape_proposed": shape_similarities(ref_shape, query, boxes).tolist(),
                 "iou": [box_iou(b, truth) for b in boxes],
                 "iou_refined": [box_iou(b, truth) for b in refined],
                 "matches": {str(k): v for k, v in matches.items()},
@@ -109,33 +111,57 @@ def record(args) -> None:
                 print(f"{n} queries", flush=True)
 
 
-# name -> (count recorded, MatchFusion overrides, candidates refined, candidates checked)
+@dataclass(frozen=True)
+class Rule:
+    """One way to run the second stage and the last look on a record."""
+
+    count: str = "affine@0.8/8.0"  # which recorded count the check weighs
+    overrides: tuple[tuple[str, float], ...] = ()  # MatchFusion fields changed
+    refined: int = 20  # proposals refined (LiteConfig.second_stage); needs that many recorded
+    checked: int = 14  # candidates checked (LiteConfig.match_check)
+    # Logits per unit of a proposal's outline cosine beyond the pool's median, added to the first
+    # stage's score to choose the ones refined (0: the first stage's order).
+    pre_outline: float = 0.0
+
+
 RULES = {
-    "all mutual matches beyond 2x median": ("mutual@0.8", {"median_factor": 2.0}, 20, 14),
-    "affine inliers beyond the median (default)": ("affine@0.8/8.0", {}, 20, 14),
-    "the same, 3 logits per 10": ("affine@0.8/8.0", {"weight": 3.0}, 20, 14),
-    "the same, floor 0.6": ("affine@0.6/8.0", {}, 20, 14),
-    "the same, 12 px": ("affine@0.8/12.0", {}, 20, 14),
-    "the same, 20 checked": ("affine@0.8/8.0", {}, 20, 20),
-    "the same, no outlines": ("affine@0.8/8.0", {"shape_weight": 0.0}, 20, 14),
+    "all mutual matches beyond 2x median": Rule("mutual@0.8", (("median_factor", 2.0),)),
+    "affine inliers beyond the median (default)": Rule(),
+    "the same, 3 logits per 10": Rule(overrides=(("weight", 3.0),)),
+    "the same, floor 0.6": Rule("affine@0.6/8.0"),
+    "the same, 12 px": Rule("affine@0.8/12.0"),
+    "the same, 20 checked": Rule(checked=20),
+    "the same, no outlines": Rule(overrides=(("shape_weight", 0.0),)),
+}
+# With every refined box matched (record --checked 0).
+RULES_ALL = {
+    "the same, 30 refined": Rule(refined=30),
+    "the same, every proposal refined": Rule(refined=10_000),
+    "the same, every proposal refined, 20 checked": Rule(refined=10_000, checked=20),
+    "outlines choose the 20 refined, 5 logits": Rule(pre_outline=5.0),
+    "outlines choose the 20 refined, 10 logits": Rule(pre_outline=10.0),
 }
 
 
-def replay_one(rec: dict, fusion_state: dict, count: str, overrides: dict, k_refine: int, k_check: int):
+def replay_one(rec: dict, fusion_state: dict, rule: Rule):
     """(hit, recall@10, calibrated top score) of one record under one rule."""
     p1 = np.asarray(rec["p1"])
     p_on, sim = np.asarray(rec["p_on"]), None if rec["sim"] is None else np.asarray(rec["sim"])
-    order = np.argsort(-p1, kind="stable")
-    top = order[:k_refine]
+    z = np.log(np.clip(p1, 1e-6, 1)) - np.log1p(-np.clip(p1, 0, 1 - 1e-6))
+    if rule.pre_outline:
+        cos = np.asarray(rec["shape_proposed"])
+        z = z + rule.pre_outline * (cos - np.median(cos))
+    order = np.argsort(-z, kind="stable")
+    top = order[: rule.refined]
     p = p1.copy()
     p[top] = fuse(fusion_state, p1[top], p_on[top], None if sim is None else sim[top])
-    order = np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k_refine:]])
+    order = np.concatenate([top[np.argsort(-p[top], kind="stable")], order[rule.refined :]])
     refined = np.zeros(len(p1), bool)
     refined[top] = True
     iou = np.where(refined, rec["iou_refined"], rec["iou"])
-    check = order[: min(k_check, len(order))]
-    counts = np.array([rec["matches"].get(str(int(i)), {}).get(count, 0) for i in check], np.float64)
-    fusion = replace(MATCH_FUSION, **overrides)
+    check = order[: min(rule.checked, len(order))]
+    counts = np.array([rec["matches"].get(str(int(i)), {}).get(rule.count, 0) for i in check], np.float64)
+    fusion = replace(MATCH_FUSION, **dict(rule.overrides))
     p[check] = fuse_matches(p[check], counts, fusion, shape=np.asarray(rec["shape"])[check])
     p = calibrate(p, fusion)
     order = np.concatenate([check[np.argsort(-p[check], kind="stable")], order[len(check) :]])
@@ -147,8 +173,10 @@ def replay(args) -> None:
     pools = {f: [json.loads(x) for x in f.read_text().splitlines() if x.strip()] for f in args.pools}
     for f, recs in pools.items():
         print(f"{f} ({len(recs)} queries): hit rate / recall@10 / misses below 0.5 / hits below 0.5")
-        for name, (count, overrides, k_refine, k_check) in RULES.items():
-            rows = [replay_one(r, fusion_state, count, overrides, k_refine, k_check) for r in recs]
+        # Recorded with --checked 0: more boxes matched a query than the default 20, on average.
+        every = np.mean([len(r["matches"]) for r in recs]) > CHECKED
+        for name, rule in {**RULES, **(RULES_ALL if every else {})}.items():
+            rows = [replay_one(r, fusion_state, rule) for r in recs]
             hit = np.array([h for h, _, _ in rows])
             low = np.array([s < 0.5 for _, _, s in rows])
             r10 = np.mean([r for _, r, _ in rows])
@@ -166,6 +194,9 @@ def main() -> None:
     rec.add_argument("out", type=Path, help="the records, JSONL")
     rec.add_argument("--limit", type=int, default=None, help="the first this many pairs")
     rec.add_argument("--threads", type=int, default=1)
+    rec.add_argument(
+        "--checked", type=int, default=CHECKED, help="refined boxes matched, first stage order (0: all)"
+    )
     rep = sub.add_parser("replay", help="replay the last stages under each rule")
     rep.add_argument("pools", type=Path, nargs="+")
     args = ap.parse_args()
