@@ -58,3 +58,21 @@ def test_crop_grayscale_and_elongated():
     img = np.random.default_rng(0).integers(0, 255, (20, 900), dtype=np.uint8)
     crop, p = crop_square(img, (0, 0, 900, 20), 64)
     assert crop.shape == (64, 64)
+
+
+@pytest.mark.parametrize("size", [24, 200])  # shrinking (area path) and enlarging (linear path)
+@pytest.mark.parametrize("channels", [0, 3])
+def test_crop_of_a_square_over_the_border_is_the_crop_of_the_padded_image(size, channels):
+    # The crop pads only the square's own part: it must equal cropping an image already padded.
+    rng = np.random.default_rng(size + channels)
+    shape = (60, 80, channels) if channels else (60, 80)
+    img = rng.integers(0, 256, shape, dtype=np.uint8)
+    m = 150
+    pad = ((m, m), (m, m)) + (((0, 0),) if channels else ())
+    padded = np.pad(img, pad, constant_values=17)
+    boxes = ((-30.3, -10, 20, 35.5), (70.2, 50, 110, 95), (-120, 5, -90, 40), (0, 0, 80, 60))
+    for box in boxes:
+        got, p = crop_square(img, box, size, 1.3, pad_value=17)
+        want, q = crop_square(padded, tuple(v + m for v in box), size, 1.3, pad_value=17)
+        assert p.x0 + m == pytest.approx(q.x0) and p.side == pytest.approx(q.side)
+        np.testing.assert_array_equal(got, want)

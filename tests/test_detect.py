@@ -32,6 +32,7 @@ from dvmcli.detect.maps import (
     TARGET_IN_CHANNELS,
     best_descriptor_map,
     colour_backprojection,
+    colour_backprojections,
     colour_histogram,
     colour_index,
     head_inputs,
@@ -158,6 +159,26 @@ def test_best_descriptor_map_is_each_cells_best_cosine(rng):
     assert got.shape == (1, 5, 6)
     np.testing.assert_allclose(got[0].numpy(), want, atol=1e-5)
     assert torch.equal(best_descriptor_map(desc, ref[:0]), torch.zeros(1, 5, 6))
+
+
+def test_best_descriptor_map_of_a_batch_is_each_items(rng):
+    desc = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(3, 64, 4, 5))).float(), dim=1)
+    ref = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(9, 64))).float(), dim=1)
+    got = best_descriptor_map(desc, ref)
+    assert got.shape == (3, 1, 4, 5)
+    for i in range(3):
+        torch.testing.assert_close(got[i], best_descriptor_map(desc[i], ref), atol=1e-6, rtol=0)
+    assert torch.equal(best_descriptor_map(desc, ref[:0]), torch.zeros(3, 1, 4, 5))
+
+
+def test_colour_backprojections_of_a_batch_are_each_images(rng):
+    imgs = rng.integers(0, 256, size=(4, 32, 48, 3), dtype=np.uint8)
+    imgs[1, :, :20] = (200, 40, 40)  # one image with a large patch of one colour
+    ref = colour_histogram(imgs[1, :16, :16], rng.random((16, 16)))
+    got = colour_backprojections(imgs, ref)
+    assert got.shape == (4, 4, 6) and got.dtype == np.float32
+    for i in range(4):
+        np.testing.assert_allclose(got[i], colour_backprojection(imgs[i], ref), atol=1e-6)
 
 
 def test_colour_backprojection_marks_the_references_colours():
@@ -369,6 +390,52 @@ def test_reference_cell_matching_features_follow_their_definition(scenes, lite):
         assert f[RANK_FEATURES.index("chamfer")] == pytest.approx(float(best.mean()), abs=1e-6)
         mutual = float((back & (best > 0.7)).float().mean())
         assert f[RANK_FEATURES.index("mutual")] == pytest.approx(mutual, abs=1e-6)
+
+
+def test_box_sum_ranking_features_follow_their_definition(scenes, lite):
+    """The fill, coverage, colour, similarity and appearance inputs (read from summed-area tables)
+    equal their definitions box by box."""
+    import cv2
+    import torch.nn.functional as F
+
+    from dvmcli.detect.lite import pool_embedding
+    from dvmcli.detect.prompt import colour_likelihood
+
+    p = _pairs(scenes)[0]
+    work = np.asarray(Image.open(scenes / p["query"]).convert("RGB").resize((128, 96)))
+    ref = lite.reference_features(np.asarray(Image.open(scenes / p["ref"]).convert("RGB")), p["ref_bbox"])
+    like = colour_likelihood(work, (0.8, 0.2, 0.2))
+    with torch.no_grad():
+        inp = head_inputs(lite.extractor, to_tensor(work))
+        out = lite.head(inp)[0]
+        app = lite.appearance(inp)[0]
+    boxes = np.array([[0, 0, 128, 96], [10.5, 4, 60, 50], [70, 30, 127.5, 95], [40, 40, 41, 41],
+                      [-5, 60, 30, 100]])  # fmt: skip
+    feats = lite.rank_features(work, inp, out, boxes, np.full(len(boxes), 0.5), like, ref, app=app)
+    fg = torch.sigmoid(out[5])
+    fg_px = cv2.resize(fg.numpy(), (128, 96), interpolation=cv2.INTER_LINEAR).astype(np.float64)
+    desc = inp[0, :64]
+    col = {k: RANK_FEATURES.index(k) for k in ("fill", "coverage", "colour", "similarity", "appearance")}
+    for b, f in zip(boxes, feats, strict=True):
+        x0, y0 = int(np.clip(np.floor(b[0]), 0, 127)), int(np.clip(np.floor(b[1]), 0, 95))
+        x1, y1 = int(np.clip(np.ceil(b[2]), x0 + 1, 128)), int(np.clip(np.ceil(b[3]), y0 + 1, 96))
+        inside = fg_px[y0:y1, x0:x1].sum()
+        ex, ey = (x1 - x0) // 4 + 1, (y1 - y0) // 4 + 1
+        around = fg_px[max(y0 - ey, 0) : y1 + ey, max(x0 - ex, 0) : x1 + ex].sum()
+        assert f[col["fill"]] == pytest.approx(inside / ((x1 - x0) * (y1 - y0)), rel=1e-5)
+        assert f[col["coverage"]] == pytest.approx(inside / around, rel=1e-5)
+        wpx = fg_px[y0:y1, x0:x1] + 1e-3
+        assert f[col["colour"]] == pytest.approx((like[y0:y1, x0:x1] * wpx).sum() / wpx.sum(), rel=1e-5)
+        c0, r0 = x0 // STRIDE, y0 // STRIDE
+        c1, r1 = max(c0 + 1, -(-x1 // STRIDE)), max(r0 + 1, -(-y1 // STRIDE))
+        side = max(b[2] - b[0], b[3] - b[1])
+        rs = min(ref.scales, key=lambda s: abs(np.log(max(side, 1.0) / s.object_px)))
+        weights = fg[r0:r1, c0:c1].flatten() + 1e-3
+        mean = F.normalize((desc[:, r0:r1, c0:c1].flatten(1) * weights).sum(1), dim=0)
+        assert f[col["similarity"]] == pytest.approx(float(mean @ rs.mean), abs=1e-5)
+        fr = fg[r0:r1, c0:c1]
+        pooled = pool_embedding(app[:, r0:r1, c0:c1], fr * (fr > 0.5) + 1e-4)
+        assert f[col["appearance"]] == pytest.approx(float(pooled @ rs.embedding), abs=1e-5)
 
 
 def test_ranking_uses_the_reference(scenes, lite):

@@ -124,8 +124,15 @@ def _crop_area(image: np.ndarray, p: CropParams, pad_value) -> np.ndarray:
     pads = (max(0, -iy0), max(0, iy1 - h), max(0, -ix0), max(0, ix1 - w))
     n = 1 if image.ndim == 2 else image.shape[2]
     border = pad_value if isinstance(pad_value, tuple) else (pad_value,) * n
-    padded = cv2.copyMakeBorder(image, *pads, cv2.BORDER_CONSTANT, value=border)
-    region = padded[iy0 + pads[0] : iy1 + pads[0], ix0 + pads[2] : ix1 + pads[2]]
+    # Only the square's part inside the image is padded: padding the whole image first copied it
+    # for every crop (most of the detector's ~40 crops a query).
+    region = image[max(iy0, 0) : max(min(iy1, h), 0), max(ix0, 0) : max(min(ix1, w), 0)]
+    if any(pads):
+        if region.size == 0:  # the square misses the image: all padding
+            region = np.empty((iy1 - iy0, ix1 - ix0) + image.shape[2:], image.dtype)
+            region[...] = border[0] if n == 1 else np.asarray(border[:n], image.dtype)
+        else:
+            region = cv2.copyMakeBorder(region, *pads, cv2.BORDER_CONSTANT, value=border)
     # Area-shrink to the rounded region's own scale, then a sub-pixel warp fixes
     # the rounding so the map stays exactly CropParams'.
     rs = p.size / p.side

@@ -24,6 +24,7 @@ __all__ = [
     "TARGET_IN_CHANNELS",
     "best_descriptor_map",
     "colour_backprojection",
+    "colour_backprojections",
     "colour_histogram",
     "colour_index",
     "head_inputs",
@@ -57,12 +58,13 @@ def target_inputs(inp: torch.Tensor, out: torch.Tensor, app: torch.Tensor, ref_e
 
 
 def best_descriptor_map(desc: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:
-    """``desc`` ``(64, h, w)`` unit XFeat descriptors, ``ref_cells`` ``(M, 64)`` -> ``(1, h, w)``:
+    """``desc`` ``(..., 64, h, w)`` unit XFeat descriptors, ``ref_cells`` ``(M, 64)`` -> ``(..., 1, h, w)``:
     each cell's best cosine to a reference foreground cell (0 with no reference cells)."""
     h, w = desc.shape[-2:]
     if not len(ref_cells):
-        return desc.new_zeros(1, h, w)
-    return (ref_cells.to(desc.dtype) @ desc.flatten(1)).max(0).values.view(1, h, w)
+        return desc.new_zeros(desc.shape[:-3] + (1, h, w))
+    best = (ref_cells.to(desc.dtype) @ desc.flatten(-2)).max(-2).values
+    return best.view(desc.shape[:-3] + (1, h, w))
 
 
 def colour_backprojection(
@@ -80,6 +82,19 @@ def colour_backprojection(
     per_px = ratio[idx].reshape(image.shape[:2]).astype(np.float32)
     cells = (image.shape[1] // STRIDE, image.shape[0] // STRIDE)
     return cv2.resize(per_px, cells, interpolation=cv2.INTER_AREA)
+
+
+def colour_backprojections(images: np.ndarray, ref_hist: np.ndarray) -> np.ndarray:
+    """:func:`colour_backprojection` of each of ``(B, H, W, 3)`` uint8 RGB images of one size, in
+    one colour conversion: ``(B, H/8, W/8)`` float32."""
+    B, H, W = images.shape[:3]
+    n = len(ref_hist)
+    idx = colour_index(images.reshape(B * H, W, 3)).reshape(B, H * W)
+    here = np.bincount((idx + n * np.arange(B)[:, None]).reshape(-1), minlength=B * n).reshape(B, n)
+    ratio = ref_hist / (ref_hist + here / (H * W) + 1e-6)
+    per_px = np.take_along_axis(ratio, idx, 1).astype(np.float32)
+    # 8 x 8 means: what INTER_AREA computes for an exact eighth.
+    return per_px.reshape(B, H // STRIDE, STRIDE, W // STRIDE, STRIDE).mean((2, 4), dtype=np.float32)
 
 
 def head_inputs(extractor, images: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,7 @@ from dvmcli.detect.maps import (
     STRIDE,
     TARGET_IN_CHANNELS,
     best_descriptor_map,
-    colour_backprojection,
+    colour_backprojections,
     head_inputs,
     target_inputs,
     to_tensor,
@@ -123,8 +123,8 @@ def refine_inputs(det, image: np.ndarray, boxes: np.ndarray, ref) -> tuple[torch
     app = det.appearance(inp)
     emb = ref.embedding[None].expand(len(crops), -1)
     cells = ref.cells
-    best = torch.stack([best_descriptor_map(inp[i, :64], cells) for i in range(len(crops))])
-    colour = torch.stack([torch.from_numpy(colour_backprojection(c, ref.hist))[None] for c in crops])
+    best = best_descriptor_map(inp[:, :64], cells)
+    colour = torch.from_numpy(colour_backprojections(np.stack(crops), ref.hist))[:, None]
     t_in = target_inputs(inp, out, app, emb, best, colour)
     tgt = det.target(t_in)
     g = REFINE_SIZE // STRIDE
