@@ -132,6 +132,12 @@ RULES = {
     "the same, 12 px": Rule("affine@0.8/12.0"),
     "the same, 20 checked": Rule(checked=20),
     "the same, no outlines": Rule(overrides=(("shape_weight", 0.0),)),
+    # Fewer refined and checked: what the two last stages' time buys (each refined box is a crop
+    # through XFeat and three heads, each checked one a share of a keypoint crop).
+    "the same, 16 refined": Rule(refined=16),
+    "the same, 12 refined, 12 checked": Rule(refined=12, checked=12),
+    "the same, 10 refined, 10 checked": Rule(refined=10, checked=10),
+    "the same, 20 refined, 10 checked": Rule(checked=10),
 }
 # With every refined box matched (record --checked 0).
 RULES_ALL = {

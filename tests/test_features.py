@@ -345,3 +345,17 @@ def test_xfeats_sparse_path_gives_kornias_keypoints(pretrained):
             assert len(b["keypoints"]) > 20
             for key in ("keypoints", "scores", "descriptors"):
                 assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("pretrained", [False, pytest.param(True, marks=needs_wheels)])
+def test_xfeats_dense_maps_are_kornias_network_outputs(pretrained):
+    # The dense maps skip the keypoint head; descriptors and reliability must be the network's.
+    torch.manual_seed(0)
+    ex = get_extractor("xfeat", pretrained=pretrained)
+    x = torch.from_numpy(np.stack([textured(128, seed=7)[:, :96]] * 2)).permute(0, 3, 1, 2).float() / 255
+    with torch.inference_mode():
+        desc, rel = ex.maps(x)
+        feats, _, heat = ex.model.net(x.contiguous(memory_format=torch.channels_last))
+    assert desc.shape == (2, 64, 16, 12) and rel.shape == (2, 1, 16, 12)
+    torch.testing.assert_close(desc, torch.nn.functional.normalize(feats, dim=1), rtol=0, atol=1e-6)
+    torch.testing.assert_close(rel, heat, rtol=0, atol=1e-6)

@@ -89,6 +89,23 @@ def _features(kp, desc, scores, image, name, scales=None) -> Features:
     )
 
 
+def _dense_maps(net: torch.nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """kornia's ``XFeatModel`` forward without its keypoint head: descriptors ``(B, 64, H/8, W/8)``
+    (not normalised) and reliability ``(B, 1, H/8, W/8)`` of images ``(B, C, H, W)``. The keypoint
+    logits are a twelfth of the network's time on the detector's crops, and the dense maps'
+    readers never look at them."""
+    x = net.norm(x.mean(dim=1, keepdim=True))
+    x1 = net.block1(x)
+    x3 = net.block3(net.block2(x1 + net.skip1(x)))
+    x4 = net.block4(x3)
+    x5 = net.block5(x4)
+    size = x3.shape[-2:]
+    x4 = F.interpolate(x4, size, mode="bilinear", align_corners=False)
+    x5 = F.interpolate(x5, size, mode="bilinear", align_corners=False)
+    feats = net.block_fusion(x3 + x4 + x5)
+    return feats, net.heatmap_head(feats)
+
+
 def xfeat_sparse(model, x: torch.Tensor, top_k: int) -> list[dict[str, torch.Tensor]]:
     """kornia's ``XFeat.detectAndCompute(x, top_k)``, the same keypoints, scores and descriptors
     for a ``(B, 3, H, W)`` batch, with two passes fewer a crop: no resize of an image whose sides
@@ -185,7 +202,7 @@ class XFeatExtractor:
         """
         if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] % 32 or images.shape[3] % 32:
             raise InputError(f"xfeat maps: expected (B, 3, 32k, 32m) images, got {tuple(images.shape)}")
-        feats, _, reliability = self.model.net(images.contiguous(memory_format=torch.channels_last))
+        feats, reliability = _dense_maps(self.model.net, images.contiguous(memory_format=torch.channels_last))
         return F.normalize(feats.float(), dim=1).contiguous(), reliability.float().contiguous()
 
     @torch.inference_mode()
@@ -195,7 +212,7 @@ class XFeatExtractor:
         h, w = image.shape[:2]
         H, W = max(32, h // 32 * 32), max(32, w // 32 * 32)
         x = F.interpolate(_to_tensor(image), size=(H, W), mode="bilinear", align_corners=False)
-        feats, _, _ = self.model.net(x.contiguous(memory_format=torch.channels_last))
+        feats, _ = _dense_maps(self.model.net, x.contiguous(memory_format=torch.channels_last))
         # A non-square resize has two strides; report the mean (they differ by < 32/side).
         stride = 0.5 * (w / (W / 8) + h / (H / 8))
         return DenseFeatures(F.normalize(feats[0].float(), dim=0), stride, (w, h), self.name)
