@@ -655,3 +655,33 @@ def test_a_query_larger_than_the_working_size_runs_at_its_own_size_up_to_the_cap
     assert LiteDetector(working_size=640, max_working_size=576).size_for(1000, 800) == 640  # never below it
     with pytest.raises(ValueError, match="max_working_size must be at least 64"):
         LiteConfig(max_working_size=32)
+
+
+def test_outline_prescreen_lets_the_references_outline_into_the_second_stage():
+    import cv2
+
+    rng = np.random.default_rng(4)
+    tri = np.array([[10, 80], [48, 12], [86, 80]], np.int32)
+    ref = np.zeros((96, 96, 3), np.uint8)
+    cv2.fillPoly(ref, [tri], (255, 255, 255))
+    query = np.zeros((120, 320, 3), np.uint8)
+    cv2.fillPoly(query, [tri + (10, 10)], (255, 255, 255))  # the reference's outline at box 0
+    query[10:100, 120:210] = rng.integers(0, 256, (90, 90, 3), dtype=np.uint8)  # clutter at boxes 1, 2
+    query[10:100, 220:310] = rng.integers(0, 256, (90, 90, 3), dtype=np.uint8)
+    boxes = np.array([[15.0, 17, 101, 95], [120, 10, 210, 100], [220, 10, 310, 100]])
+    p, order = np.array([0.2, 0.9, 0.8]), np.array([1, 2, 0])
+    ref_box = (5.0, 7.0, 91.0, 85.0)
+    screened = LiteDetector(second_stage=1, outline_prescreen=20.0)
+    assert screened.prescreen(query, ref, ref_box, boxes, p, order)[0] == 0
+    # Off, or with every proposal refined anyway, the first stage's order stands.
+    for det in (
+        LiteDetector(second_stage=1, outline_prescreen=0.0),
+        LiteDetector(second_stage=3, outline_prescreen=20.0),
+    ):
+        np.testing.assert_array_equal(det.prescreen(query, ref, ref_box, boxes, p, order), order)
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_outline_prescreen_must_be_a_finite_weight(bad):
+    with pytest.raises(ValueError, match="outline_prescreen must be a finite number >= 0"):
+        LiteConfig(outline_prescreen=bad)

@@ -115,6 +115,11 @@ class LiteConfig:
     # fewer studio scenes (0.820 -> 0.810), for about a quarter more of the detector's time. Without
     # the check, 7 was best on held-out training-split scenes (3 to 20 compared there).
     second_stage: int = 20
+    # Logits per unit of a proposal's outline cosine to the reference's beyond the proposals'
+    # median (dvmcli.detect.keymatch.shape_similarities), added to the first stage's score only to
+    # choose the ones the second stage refines (0: the first stage's order). It lets a proposal of
+    # the reference's outline into the second stage where the first stage ranked it just out.
+    outline_prescreen: float = 0.0
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
     # The last look (dvmcli.detect.keymatch): the best this many candidates after the second stage are
     # re-ranked by their keypoint matches to the reference box (0: off; it needs a reference). After
@@ -156,6 +161,8 @@ class LiteConfig:
             raise ValueError(f"max_working_size must be at least 64 or None, got {self.max_working_size}")
         if self.match_check < 0:
             raise ValueError(f"match_check must be >= 0, got {self.match_check}")
+        if not (np.isfinite(self.outline_prescreen) and self.outline_prescreen >= 0):
+            raise ValueError(f"outline_prescreen must be a finite number >= 0, got {self.outline_prescreen}")
         if self.second_stage < 0 or self.second_stage_passes < 1:
             raise ValueError(
                 f"second_stage must be >= 0 and second_stage_passes >= 1, got {self.second_stage}, "
@@ -721,6 +728,23 @@ class LiteDetector:
             sim = verify_similarity(self.verifier, reference, reference_box, image, refined)
         return top, refined, p_on, sim
 
+    def prescreen(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
+                  p: np.ndarray, order: np.ndarray) -> np.ndarray:  # fmt: skip
+        """The order ``(N,)`` in which the second stage takes the proposals: by the first stage's
+        logit plus ``LiteConfig.outline_prescreen`` times each box's outline cosine beyond the
+        median. ``boxes`` ``(N, 4)`` image px, ``p`` ``(N,)`` the first stage's probabilities;
+        ``order`` comes back unchanged where the pre-screen or the second stage is off."""
+        w = self.config.outline_prescreen
+        if not w or not self.config.second_stage or len(order) <= self.config.second_stage:
+            return order
+        ref = self.reference_features(reference, reference_box)
+        if ref.shape is None:
+            ref.shape = shape_descriptor(reference, ref.box)
+        cos = shape_similarities(ref.shape, image, boxes)
+        q = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
+        z = np.log(q) - np.log1p(-q) + w * (cos - float(np.median(cos)))
+        return np.argsort(-z, kind="stable")
+
     def second_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
                      p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, ...]:  # fmt: skip
         """The refinement head on the best ``LiteConfig.second_stage`` proposals (image px).
@@ -826,6 +850,7 @@ class LiteDetector:
                 self.last_proposals = list(props)
                 return Detection(full, float(p[best]), float(whole[k]), "full-image", props, tuple(warnings))
         if reference is not None and ranking != "prompt":
+            order = self.prescreen(image, reference, reference_box, boxes, p, order)
             boxes, p, order = self.second_stage(image, reference, reference_box, boxes, p, order)
             p, order = self.match_stage(image, reference, reference_box, boxes, p, order)
             best = order[0]
