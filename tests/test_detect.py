@@ -673,11 +673,11 @@ def test_outline_prescreen_lets_the_references_outline_into_the_second_stage():
     ref_box = (5.0, 7.0, 91.0, 85.0)
     screened = LiteDetector(second_stage=1, outline_prescreen=20.0)
     assert screened.prescreen(query, ref, ref_box, boxes, p, order)[0] == 0
-    # Off, or with every proposal refined anyway, the first stage's order stands.
-    for det in (
-        LiteDetector(second_stage=1, outline_prescreen=0.0),
-        LiteDetector(second_stage=3, outline_prescreen=20.0),
-    ):
+    # Off, with every proposal refined anyway, or without a second stage, the first stage's order stands.
+    headless = LiteDetector(second_stage=1, outline_prescreen=20.0)
+    headless.refiner = None
+    off = LiteDetector(second_stage=1, outline_prescreen=0.0)
+    for det in (off, LiteDetector(second_stage=3, outline_prescreen=20.0), headless):
         np.testing.assert_array_equal(det.prescreen(query, ref, ref_box, boxes, p, order), order)
 
 

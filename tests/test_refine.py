@@ -174,8 +174,9 @@ def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path)
     state["fuse.w"], state["fuse.b"] = torch.tensor([1.0, 0.0]), torch.tensor(0.0)
     refiner, fusion = refine_parts(state)
     assert isinstance(refiner, RefineHead) and set(fusion) == {"w", "b"}
-    # The last look off: it would re-rank (and calibrate) the refined boxes among unrefined ones.
-    det = _refining_detector(tiny_det, refiner, fusion, second_stage=3, match_check=0)
+    # The last look off: it would re-rank (and calibrate) the refined boxes among unrefined ones;
+    # the outline pre-screen off: it would choose other boxes to refine.
+    det = _refining_detector(tiny_det, refiner, fusion, second_stage=3, match_check=0, outline_prescreen=0.0)
     d = det(img, reference=ref_img, reference_box=ref_box)
     want = _shifted(boxes[order[:3]], 0.05, img.shape[1])
     # The three refined boxes lead the proposals; the fusion weighs the first stage alone here.

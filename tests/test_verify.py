@@ -194,7 +194,8 @@ def test_weights_carry_the_verifier_and_a_broken_one_is_a_weights_error(tmp_path
 
 def test_second_stage_reranks_by_the_verifier(tmp_path):
     """A fusion that weighs the verifier alone puts the candidate it prefers first (the last look,
-    which would re-rank them by keypoint matches, off)."""
+    which would re-rank them by keypoint matches, and the outline pre-screen, which would choose
+    other candidates to refine, off)."""
     img = np.random.default_rng(1).integers(0, 60, (96, 128, 3)).astype(np.uint8)
     img[20:50, 10:40] = (220, 40, 40)
     img[50:80, 80:110] = (40, 40, 220)
@@ -202,7 +203,7 @@ def test_second_stage_reranks_by_the_verifier(tmp_path):
     ref[16:48, 16:48] = (40, 40, 220)
     torch.manual_seed(0)
     det = LiteDetector(head=ProposalHead(width=16), appearance=AppearanceHead(), target=TargetHead(width=16),
-                       pretrained=False, min_score=0.0, second_stage=3, match_check=0,
+                       pretrained=False, min_score=0.0, second_stage=3, match_check=0, outline_prescreen=0.0,
                        refiner=RefineHead(width=16, hidden=32).eval(),
                        fusion={"w": torch.tensor([0.0, 0.0, 1.0]), "b": torch.tensor(0.0)},
                        verifier=VerifyNet().eval())  # fmt: skip

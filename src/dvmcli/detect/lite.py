@@ -118,8 +118,11 @@ class LiteConfig:
     # Logits per unit of a proposal's outline cosine to the reference's beyond the proposals'
     # median (dvmcli.detect.keymatch.shape_similarities), added to the first stage's score only to
     # choose the ones the second stage refines (0: the first stage's order). It lets a proposal of
-    # the reference's outline into the second stage where the first stage ranked it just out.
-    outline_prescreen: float = 0.0
+    # the reference's outline into the second stage where the first stage ranked it just out: at 0 /
+    # 5 / 10 the three temple composite sets' hit rate 0.650 / 0.683 / 0.683, 0.683 / 0.700 / 0.700,
+    # 0.650 / 0.667 / 0.667 (recall@10 0.800 / 0.817 / 0.833 on the first), the first 200 tabletop
+    # scenes 0.510 at all three, the first 200 studio scenes 0.810 / 0.815 / 0.820.
+    outline_prescreen: float = 10.0
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
     # The last look (dvmcli.detect.keymatch): the best this many candidates after the second stage are
     # re-ranked by their keypoint matches to the reference box (0: off; it needs a reference). After
@@ -734,9 +737,10 @@ class LiteDetector:
         logit plus ``LiteConfig.outline_prescreen`` times each box's outline cosine beyond the
         median. ``boxes`` ``(N, 4)`` image px, ``p`` ``(N,)`` the first stage's probabilities;
         ``order`` comes back unchanged where the pre-screen or the second stage is off."""
-        w = self.config.outline_prescreen
-        if not w or not self.config.second_stage or len(order) <= self.config.second_stage:
-            return order
+        w, k = self.config.outline_prescreen, self.config.second_stage
+        stage = self.refiner is not None and self.target is not None and self.appearance is not None
+        if not (w and k and stage) or len(order) <= k:
+            return order  # nothing to choose: no second stage, or it takes every proposal
         ref = self.reference_features(reference, reference_box)
         if ref.shape is None:
             ref.shape = shape_descriptor(reference, ref.box)
