@@ -227,3 +227,18 @@ def test_match_check_reaches_the_detector_from_the_cli(tmp_path):
         r = CliRunner().invoke(cli, args)
         assert r.exit_code == 0, r.output
         assert json.loads(out.read_text())["bbox"]["source"] in ("detector", "full-image")
+
+
+def test_orientation_bins_are_the_unsigned_angles_bins():
+    from dvmcli.detect.keymatch import _orientation_bins
+
+    rng = np.random.default_rng(0)
+    gx, gy = (rng.integers(-1000, 1001, 20_000).astype(np.float32) for _ in range(2))
+    want = np.minimum(((np.arctan2(gy, gx) % np.pi) * (9 / np.pi)).astype(np.int64), 8)
+    got = _orientation_bins(gx, gy, 9)
+    moving = (gx != 0) | (gy != 0)
+    assert got.dtype == np.int64 and got.min() >= 0 and got.max() <= 8
+    # Only a gradient within rounding of a bin's edge may fall on its other side.
+    assert (got != want)[moving].mean() < 1e-3
+    axes = np.array([[5, 0], [-5, 0], [0, 5], [0, -5], [3, 3], [-3, -3]], np.float32)
+    np.testing.assert_array_equal(_orientation_bins(axes[:, 0], axes[:, 1], 9), [0, 0, 4, 4, 2, 2])

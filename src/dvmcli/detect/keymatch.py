@@ -188,6 +188,20 @@ def match_counts(
     return np.array([0 if flat[i] else counts[int(j)] for i, j in enumerate(same)], np.int64)
 
 
+def _orientation_bins(gx: np.ndarray, gy: np.ndarray, bins: int) -> np.ndarray:
+    """Each gradient's unsigned orientation bin, ``floor((atan2(gy, gx) mod pi) * bins / pi)``, by
+    sign tests against the bins' edges: several times faster than ``arctan2`` on a crop. Same
+    shape as ``gx``, int64 in ``[0, bins)``; a zero gradient lands anywhere (it weighs nothing)."""
+    # Folded into the upper half-plane: the angle mod pi, in [0, pi).
+    flip = (gy < 0) | ((gy == 0) & (gx < 0))
+    fx, fy = np.where(flip, -gx, gx), np.where(flip, -gy, gy)
+    out = np.zeros(gx.shape, np.int64)
+    for j in range(1, bins):
+        t = j * np.pi / bins
+        out += fy * np.float32(np.cos(t)) >= fx * np.float32(np.sin(t))  # the angle is at least t
+    return out
+
+
 def shape_descriptor(image: np.ndarray, box, size: int = SHAPE_SIZE, cells: int = SHAPE_CELLS,
                      bins: int = SHAPE_BINS, context: float = MATCH_CONTEXT) -> np.ndarray:  # fmt: skip
     """``(cells * cells * bins,)`` unit vector: the square crop of ``box`` (``context`` times its
@@ -197,8 +211,7 @@ def shape_descriptor(image: np.ndarray, box, size: int = SHAPE_SIZE, cells: int 
     crop = crop_square(np.ascontiguousarray(image), box, size, context)[0]
     grey = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY).astype(np.float32)
     gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)
-    angle = np.arctan2(gy, gx) % np.pi
-    b = np.minimum((angle * (bins / np.pi)).astype(np.int64), bins - 1)
+    b = _orientation_bins(gx, gy, bins)
     cell = (np.arange(size) * cells // size).astype(np.int64)
     index = (cell[:, None] * cells + cell[None, :]) * bins + b
     hist = np.sqrt(
