@@ -122,6 +122,9 @@ class Rule:
     # Logits per unit of a proposal's outline cosine beyond the pool's median, added to the first
     # stage's score to choose the ones refined (0: the first stage's order).
     pre_outline: float = 0.0
+    # Only the first stage's best this many have their outline read for that (0: every proposal);
+    # the rest keep their score, as if their outline were the median.
+    pre_window: int = 0
 
 
 RULES = {
@@ -146,6 +149,8 @@ RULES_ALL = {
     "the same, every proposal refined, 20 checked": Rule(refined=10_000, checked=20),
     "outlines choose the 20 refined, 5 logits": Rule(pre_outline=5.0),
     "outlines choose the 20 refined, 10 logits": Rule(pre_outline=10.0),
+    "the same, outlines of the best 36 only": Rule(pre_outline=10.0, pre_window=36),
+    "the same, outlines of the best 28 only": Rule(pre_outline=10.0, pre_window=28),
 }
 
 
@@ -155,8 +160,11 @@ def replay_one(rec: dict, fusion_state: dict, rule: Rule):
     p_on, sim = np.asarray(rec["p_on"]), None if rec["sim"] is None else np.asarray(rec["sim"])
     z = np.log(np.clip(p1, 1e-6, 1)) - np.log1p(-np.clip(p1, 0, 1 - 1e-6))
     if rule.pre_outline:
-        cos = np.asarray(rec["shape_proposed"])
-        z = z + rule.pre_outline * (cos - np.median(cos))
+        cos = np.asarray(rec["shape_proposed"], np.float64)
+        seen = np.argsort(-z, kind="stable")[: rule.pre_window or None]
+        extra = np.zeros_like(z)
+        extra[seen] = rule.pre_outline * (cos[seen] - np.median(cos[seen]))
+        z = z + extra
     order = np.argsort(-z, kind="stable")
     top = order[: rule.refined]
     p = p1.copy()
