@@ -731,6 +731,14 @@ class LiteDetector:
             sim = verify_similarity(self.verifier, reference, reference_box, image, refined)
         return top, refined, p_on, sim
 
+    def reference_outline(self, reference: np.ndarray, reference_box) -> np.ndarray:
+        """The reference box's :func:`~dvmcli.detect.keymatch.shape_descriptor`, computed once per
+        reference (the pre-screen and the last look both read it)."""
+        ref = self.reference_features(reference, reference_box)
+        if ref.shape is None:
+            ref.shape = shape_descriptor(reference, ref.box)
+        return ref.shape
+
     def prescreen(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
                   p: np.ndarray, order: np.ndarray) -> np.ndarray:  # fmt: skip
         """The order ``(N,)`` in which the second stage takes the proposals: by the first stage's
@@ -741,10 +749,7 @@ class LiteDetector:
         stage = self.refiner is not None and self.target is not None and self.appearance is not None
         if not (w and k and stage) or len(order) <= k:
             return order  # nothing to choose: no second stage, or it takes every proposal
-        ref = self.reference_features(reference, reference_box)
-        if ref.shape is None:
-            ref.shape = shape_descriptor(reference, ref.box)
-        cos = shape_similarities(ref.shape, image, boxes)
+        cos = shape_similarities(self.reference_outline(reference, reference_box), image, boxes)
         q = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
         z = np.log(q) - np.log1p(-q) + w * (cos - float(np.median(cos)))
         return np.argsort(-z, kind="stable")
@@ -780,12 +785,11 @@ class LiteDetector:
         ref = self.reference_features(reference, reference_box)
         if ref.keypoints is None:
             ref.keypoints = box_features(self.extractor, reference, np.asarray([ref.box]))[0]
-        if ref.shape is None:
-            ref.shape = shape_descriptor(reference, ref.box)
         top = order[:k]
         p = p.copy()
         counts = match_counts(self.extractor, ref.keypoints, image, boxes[top])
-        p[top] = fuse_matches(p[top], counts, shape=shape_similarities(ref.shape, image, boxes[top]))
+        outline = self.reference_outline(reference, reference_box)
+        p[top] = fuse_matches(p[top], counts, shape=shape_similarities(outline, image, boxes[top]))
         # Calibrated once for every candidate (monotone): the reported scores keep one scale.
         return calibrate(p), np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
 
