@@ -39,7 +39,7 @@ from dvmcli.detect.keymatch import (
     shape_descriptor,
     shape_similarities,
 )
-from dvmcli.detect.refine import fuse, refine
+from dvmcli.detect.refine import fuse, logit, refine
 from dvmcli.detect.verify import verify_similarity
 from dvmcli.eval.metrics import box_iou
 from dvmcli.features.matchers import MutualNearestNeighbour
@@ -158,7 +158,7 @@ def replay_one(rec: dict, fusion_state: dict, rule: Rule):
     """(hit, recall@10, calibrated top score) of one record under one rule."""
     p1 = np.asarray(rec["p1"])
     p_on, sim = np.asarray(rec["p_on"]), None if rec["sim"] is None else np.asarray(rec["sim"])
-    z = np.log(np.clip(p1, 1e-6, 1)) - np.log1p(-np.clip(p1, 0, 1 - 1e-6))
+    z = logit(p1)
     if rule.pre_outline:
         cos = np.asarray(rec["shape_proposed"], np.float64)
         seen = np.argsort(-z, kind="stable")[: rule.pre_window or None]

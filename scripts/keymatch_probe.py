@@ -22,22 +22,17 @@ import numpy as np
 import torch
 
 from dvmcli.detect.keymatch import MatchFusion, box_features, fuse_matches, match_counts
+from dvmcli.detect.refine import logit
 from dvmcli.eval.metrics import box_iou
 from dvmcli.features import get_extractor
 from dvmcli.io.images import load_image
 
-
-def _logit(p: np.ndarray) -> np.ndarray:
-    p = np.clip(p, 1e-6, 1 - 1e-6)
-    return np.log(p) - np.log1p(-p)
-
-
 RULES = {
-    "none (before)": lambda p, n: _logit(p),
-    "matches / 10, w = 1": lambda p, n: _logit(p) + n / 10,
-    "matches / 10, w = 1.5": lambda p, n: _logit(p) + 1.5 * n / 10,
-    "matches / 10, w = 2": lambda p, n: _logit(p) + 2 * n / 10,
-    "log(1 + matches), w = 1.5": lambda p, n: _logit(p) + 1.5 * np.log1p(n),
+    "none (before)": lambda p, n: logit(p),
+    "matches / 10, w = 1": lambda p, n: logit(p) + n / 10,
+    "matches / 10, w = 1.5": lambda p, n: logit(p) + 1.5 * n / 10,
+    "matches / 10, w = 2": lambda p, n: logit(p) + 2 * n / 10,
+    "log(1 + matches), w = 1.5": lambda p, n: logit(p) + 1.5 * np.log1p(n),
     "beyond the median, w = 1.5 (default)": lambda p, n: fuse_matches(p, n),
     "beyond 2x median, w = 1.5": lambda p, n: fuse_matches(p, n, MatchFusion(median_factor=2.0)),
     "beyond 2x median, w = 2": lambda p, n: fuse_matches(p, n, MatchFusion(weight=2.0, median_factor=2.0)),

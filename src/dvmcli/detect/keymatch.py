@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from dvmcli.crop import crop_square
+from dvmcli.detect.refine import logit
 from dvmcli.eval.metrics import box_iou
 from dvmcli.features.base import Features
 from dvmcli.features.matchers import MutualNearestNeighbour
@@ -244,7 +245,7 @@ def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = M
     if not len(n):
         return p
     excess = np.maximum(0.0, n - fusion.median_factor * float(np.median(n))) / 10.0
-    z = np.log(p) - np.log1p(-p) + fusion.weight * excess
+    z = logit(p) + fusion.weight * excess
     if shape is not None:
         cos = np.asarray(shape, np.float64)
         z = z + fusion.shape_weight * (cos - float(np.median(cos)))
@@ -254,6 +255,5 @@ def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = M
 def calibrate(score: np.ndarray, fusion: MatchFusion = MATCH_FUSION) -> np.ndarray:
     """``(N,)`` probabilities: ``sigmoid(calibration_scale * logit(score) + calibration_bias)`` of
     ``score`` ``(N,)`` in [0, 1] (:class:`MatchFusion`); monotone, so the order stays."""
-    p = np.clip(np.asarray(score, np.float64), 1e-6, 1 - 1e-6)
-    z = fusion.calibration_scale * (np.log(p) - np.log1p(-p)) + fusion.calibration_bias
+    z = fusion.calibration_scale * logit(score) + fusion.calibration_bias
     return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))

@@ -55,7 +55,7 @@ from dvmcli.detect.maps import (
     to_tensor,
 )
 from dvmcli.detect.prompt import ParsedPrompt, colour_likelihood, parse_prompt
-from dvmcli.detect.refine import fuse, fusion_uses_similarity, refine, refine_parts
+from dvmcli.detect.refine import fuse, fusion_uses_similarity, logit, refine, refine_parts
 from dvmcli.detect.verify import verify_parts, verify_similarity
 from dvmcli.errors import WeightsError
 from dvmcli.eval.metrics import box_iou
@@ -721,7 +721,7 @@ class LiteDetector:
         """
 
         k = self.config.second_stage if k is None else k
-        if not k or self.refiner is None or self.target is None or self.appearance is None or not len(order):
+        if not k or not self.has_second_stage or not len(order):
             return None
         top = order[:k]
         ref = self.reference_features(reference, reference_box)
@@ -730,6 +730,11 @@ class LiteDetector:
         if self.verifier is not None:
             sim = verify_similarity(self.verifier, reference, reference_box, image, refined)
         return top, refined, p_on, sim
+
+    @property
+    def has_second_stage(self) -> bool:
+        """Whether the weights hold what the second stage runs: refinement, appearance and target heads."""
+        return self.refiner is not None and self.target is not None and self.appearance is not None
 
     def reference_outline(self, reference: np.ndarray, reference_box) -> np.ndarray:
         """The reference box's :func:`~dvmcli.detect.keymatch.shape_descriptor`, computed once per
@@ -746,12 +751,10 @@ class LiteDetector:
         median. ``boxes`` ``(N, 4)`` image px, ``p`` ``(N,)`` the first stage's probabilities;
         ``order`` comes back unchanged where the pre-screen or the second stage is off."""
         w, k = self.config.outline_prescreen, self.config.second_stage
-        stage = self.refiner is not None and self.target is not None and self.appearance is not None
-        if not (w and k and stage) or len(order) <= k:
+        if not (w and k and self.has_second_stage) or len(order) <= k:
             return order  # nothing to choose: no second stage, or it takes every proposal
         cos = shape_similarities(self.reference_outline(reference, reference_box), image, boxes)
-        q = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
-        z = np.log(q) - np.log1p(-q) + w * (cos - float(np.median(cos)))
+        z = logit(p) + w * (cos - float(np.median(cos)))
         return np.argsort(-z, kind="stable")
 
     def second_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,

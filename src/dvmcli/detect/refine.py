@@ -37,7 +37,7 @@ from dvmcli.detect.maps import (
 
 __all__ = ["REFINE_CONTEXT", "REFINE_IN_CHANNELS", "REFINE_SIZE", "VERIFY_SCALE", "RefineHead",
            "apply_deltas", "box_deltas", "crop_windows", "fuse", "fuse_inputs", "fusion_uses_similarity",
-           "refine", "refine_inputs", "refine_loss", "refine_parts"]  # fmt: skip
+           "logit", "refine", "refine_inputs", "refine_loss", "refine_parts"]  # fmt: skip
 
 REFINE_SIZE = 128  # crop side, px: 16x16 XFeat cells
 REFINE_CONTEXT = 2.0  # crop side / the candidate's longer side: room for a box half the object's size
@@ -185,7 +185,9 @@ def refine_parts(state: dict[str, torch.Tensor]) -> tuple[RefineHead | None, dic
     return head, state_part(state, "fuse.")
 
 
-def _logit(p: np.ndarray) -> np.ndarray:
+def logit(p: np.ndarray) -> np.ndarray:
+    """``log(p / (1 - p))`` ``(N,)`` float64 of probabilities ``(N,)``, clipped to ``[1e-6, 1 - 1e-6]``
+    first (the detector's stages fuse and calibrate scores as logits)."""
     p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
     return np.log(p) - np.log1p(-p)
 
@@ -194,7 +196,7 @@ def fuse_inputs(p_rank: np.ndarray, p_on: np.ndarray, similarity: np.ndarray | N
     """``(N, 2)``: the logits of the first stage's ranking probability and the second's on-target
     one; ``(N, 3)`` with the verifier's cosine over its temperature (:data:`VERIFY_SCALE`) where
     ``similarity`` ``(N,)`` is given (:func:`dvmcli.detect.verify.verify_similarity`)."""
-    cols = [_logit(p_rank), _logit(p_on)]
+    cols = [logit(p_rank), logit(p_on)]
     if similarity is not None:
         cols.append(np.asarray(similarity, np.float64) * VERIFY_SCALE)
     return np.stack(cols, 1)
