@@ -26,13 +26,13 @@ import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from dvmcli.detect import get_detector
 from dvmcli.detect.keymatch import (
     MATCH_FUSION,
+    affine_inliers,
     box_features,
     calibrate,
     fuse_matches,
@@ -49,13 +49,6 @@ from dvmcli.io.pairs import read_pairs
 CHECKED = 20  # refined boxes whose matches are recorded (the detector refines 20 and checks 14)
 FLOORS = (0.6, 0.7, 0.8)  # cosine floors of the mutual matches recorded
 INLIER_PX = (4.0, 8.0, 12.0)  # RANSAC inlier distances recorded, px of the 256 px crops
-
-
-def _affine_inliers(a: np.ndarray, b: np.ndarray, px: float) -> int:
-    if len(a) < 4:
-        return 0
-    _, inl = cv2.estimateAffine2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=px)
-    return 0 if inl is None else int(inl.sum())
 
 
 def record(args) -> None:
@@ -89,11 +82,10 @@ def record(args) -> None:
                 row = {}
                 for floor in FLOORS:
                     m = MutualNearestNeighbour(ratio=1.0, min_similarity=floor)(ref_kp, f)
-                    a = np.ascontiguousarray(ref_kp.keypoints[m.idx0], np.float32)
-                    b = np.ascontiguousarray(f.keypoints[m.idx1], np.float32)
+                    a, b = ref_kp.keypoints[m.idx0], f.keypoints[m.idx1]
                     row[f"mutual@{floor}"] = len(m)
                     for px in INLIER_PX:
-                        row[f"affine@{floor}/{px}"] = _affine_inliers(a, b, px)
+                        row[f"affine@{floor}/{px}"] = affine_inliers(a, b, px)
                 matches[int(i)] = row
             ref_shape = shape_descriptor(ref_img, ref.box)
             shape = shape_similarities(ref_shape, query, refined)

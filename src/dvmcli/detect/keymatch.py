@@ -45,6 +45,7 @@ __all__ = [
     "MATCH_SIMILARITY",
     "MATCH_SIZE",
     "MatchFusion",
+    "affine_inliers",
     "box_features",
     "calibrate",
     "consistent_count",
@@ -153,10 +154,16 @@ def consistent_count(f0: Features, f1: Features, min_similarity: float = MATCH_S
     explains within ``inlier_px`` (OpenCV's RANSAC, which seeds its own generator: the same
     inputs give the same count). Fewer than 4 matches count 0: three fix any affine map."""
     m = MutualNearestNeighbour(ratio=1.0, min_similarity=min_similarity)(f0, f1)
-    if len(m) < 4:
+    return affine_inliers(f0.keypoints[m.idx0], f1.keypoints[m.idx1], inlier_px)
+
+
+def affine_inliers(a: np.ndarray, b: np.ndarray, inlier_px: float = MATCH_INLIER_PX) -> int:
+    """How many of the matched points ``a`` -> ``b`` ``(N, 2)`` px one 2D affine map explains within
+    ``inlier_px`` (OpenCV's RANSAC, which seeds its own generator: the same inputs give the same
+    count); fewer than 4 matches count 0: three fix any affine map."""
+    if len(a) < 4:
         return 0
-    a = np.ascontiguousarray(f0.keypoints[m.idx0], np.float32)
-    b = np.ascontiguousarray(f1.keypoints[m.idx1], np.float32)
+    a, b = np.ascontiguousarray(a, np.float32), np.ascontiguousarray(b, np.float32)
     _, inliers = cv2.estimateAffine2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=float(inlier_px))
     return 0 if inliers is None else int(inliers.sum())
 
