@@ -6,10 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from dvmcli.crop import crop_square
 from dvmcli.detect.keymatch import (
+    MATCH_CONTEXT,
     MATCH_FUSION,
     SHAPE_BINS,
     SHAPE_CELLS,
+    SHAPE_SIZE,
     MatchFusion,
     calibrate,
     consistent_count,
@@ -17,6 +20,7 @@ from dvmcli.detect.keymatch import (
     match_counts,
     mutual_count,
     shape_descriptor,
+    shape_descriptors,
     shape_similarities,
 )
 from dvmcli.detect.lite import LiteConfig, LiteDetector
@@ -114,6 +118,40 @@ def test_shape_descriptor_is_a_unit_histogram_of_edge_orientations():
     assert not shape_descriptor(np.full((200, 200, 3), 90, np.uint8), box).any()  # no edges
     sims = shape_similarities(tall, _outline(True), np.array([box, [50, 50, 50, 150], [0, 0, 40, 40]]))
     assert sims[0] == pytest.approx(1.0) and sims[1] == 0.0 and sims[2] < 0.9
+
+
+def _descriptor_by_arctan2(image: np.ndarray, box) -> np.ndarray:
+    """shape_descriptor's definition, one crop at a time, orientations from np.arctan2."""
+    import cv2
+
+    crop = crop_square(image, box, SHAPE_SIZE, MATCH_CONTEXT)[0]
+    grey = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)
+    angle = np.mod(np.arctan2(gy.astype(np.float64), gx), np.pi)
+    b = np.minimum((angle * SHAPE_BINS / np.pi).astype(np.int64), SHAPE_BINS - 1)
+    cell = np.arange(SHAPE_SIZE) * SHAPE_CELLS // SHAPE_SIZE
+    hist = np.zeros((SHAPE_CELLS, SHAPE_CELLS, SHAPE_BINS))
+    rows, cols = np.meshgrid(cell, cell, indexing="ij")
+    np.add.at(hist, (rows, cols, b), np.hypot(gx, gy))
+    hist = np.sqrt(hist.ravel())
+    return hist / np.linalg.norm(hist)
+
+
+def test_batched_outlines_equal_each_box_by_the_definition():
+    rng = np.random.default_rng(3)
+    image = (rng.random((120, 160, 3)) * 255).astype(np.uint8)
+    # Boxes inside, across the border and outside the image, shrunk and enlarged to 64 px.
+    boxes = np.array(
+        [[10, 10, 60, 50], [-20, 30, 40, 90], [100, 70, 170, 130], [70, 20, 78, 28], [200, 5, 230, 40]], float
+    )
+    batch = shape_descriptors(image, boxes)
+    assert batch.shape == (5, SHAPE_CELLS * SHAPE_CELLS * SHAPE_BINS)
+    for box, row in zip(boxes[:4], batch[:4], strict=True):
+        # A gradient exactly on a bin edge may fall either side of it under arctan2's rounding.
+        assert float(row @ _descriptor_by_arctan2(image, box)) > 1 - 1e-6
+        np.testing.assert_array_equal(row, shape_descriptor(image, box))
+    assert not batch[4].any()  # all padding: no gradients
+    assert shape_descriptors(image, np.zeros((0, 4))).shape == (0, batch.shape[1])
 
 
 def test_calibration_rescales_the_logit_and_keeps_the_order():

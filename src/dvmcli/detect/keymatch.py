@@ -53,6 +53,7 @@ __all__ = [
     "match_counts",
     "mutual_count",
     "shape_descriptor",
+    "shape_descriptors",
     "shape_similarities",
 ]
 
@@ -216,30 +217,44 @@ def shape_descriptor(image: np.ndarray, box, size: int = SHAPE_SIZE, cells: int 
     longer side, image px) at ``size`` px in grey, its Sobel gradients' unsigned orientations
     binned over a ``cells`` x ``cells`` grid, weighted by magnitude, square-rooted (a Hellinger
     kernel: a few strong edges do not drown the rest). All zeros for a crop without gradients."""
-    crop = crop_square(np.ascontiguousarray(image), box, size, context)[0]
-    grey = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)
-    b = _orientation_bins(gx, gy, bins)
+    return shape_descriptors(image, np.asarray(box, np.float64).reshape(1, 4), size, cells, bins, context)[0]
+
+
+def shape_descriptors(image: np.ndarray, boxes: np.ndarray, size: int = SHAPE_SIZE, cells: int = SHAPE_CELLS,
+                      bins: int = SHAPE_BINS, context: float = MATCH_CONTEXT) -> np.ndarray:  # fmt: skip
+    """:func:`shape_descriptor` of each box of ``boxes`` ``(B, 4)``: ``(B, cells * cells * bins)``.
+
+    The crops and their gradients are made one by one; the orientations and histograms of all of
+    them together (at 64 px the per-crop numpy calls cost more than their arithmetic)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    dim = cells * cells * bins
+    if not len(boxes):
+        return np.zeros((0, dim))
+    image = np.ascontiguousarray(image)
+    grey = [cv2.cvtColor(crop_square(image, b, size, context)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+            for b in boxes]  # fmt: skip
+    gx = np.stack([cv2.Sobel(g, cv2.CV_32F, 1, 0) for g in grey])
+    gy = np.stack([cv2.Sobel(g, cv2.CV_32F, 0, 1) for g in grey])
     cell = (np.arange(size) * cells // size).astype(np.int64)
-    index = (cell[:, None] * cells + cell[None, :]) * bins + b
+    index = (cell[:, None] * cells + cell[None, :]) * bins + _orientation_bins(gx, gy, bins)
+    index += (np.arange(len(boxes), dtype=np.int64) * dim)[:, None, None]  # each crop its own bins
     hist = np.sqrt(
-        np.bincount(index.ravel(), weights=np.hypot(gx, gy).ravel(), minlength=cells * cells * bins)
-    )
-    norm = float(np.linalg.norm(hist))
-    return hist / norm if norm > 0 else hist
+        np.bincount(index.ravel(), weights=np.hypot(gx, gy).ravel(), minlength=len(boxes) * dim)
+    ).reshape(len(boxes), dim)
+    norm = np.linalg.norm(hist, axis=1, keepdims=True)
+    return np.divide(hist, norm, out=np.zeros_like(hist), where=norm > 0)
 
 
 def shape_similarities(reference: np.ndarray, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Cosines ``(B,)`` between the reference's :func:`shape_descriptor` ``(D,)`` and each box's
     of ``boxes`` ``(B, 4)`` in ``image`` (0 for a box without area)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    flat = ~((boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]))
-    return np.array(
-        [
-            0.0 if f else float(shape_descriptor(image, b) @ reference)
-            for b, f in zip(boxes, flat, strict=True)
-        ]
-    )
+    solid = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    out = np.zeros(len(boxes))
+    if solid.any():
+        # A product and a sum, not a BLAS matmul: OpenBLAS's threads would spin against torch's.
+        out[solid] = (shape_descriptors(image, boxes[solid]) * np.asarray(reference, np.float64)).sum(1)
+    return out
 
 
 def fuse_matches(score: np.ndarray, matches: np.ndarray, fusion: MatchFusion = MATCH_FUSION,
