@@ -193,6 +193,22 @@ def test_colour_backprojection_marks_the_references_colours():
     np.testing.assert_allclose(bp[:, 2:], 0.0, atol=1e-6)
 
 
+def test_colour_index_is_the_hsv_bin_by_its_definition():
+    import cv2
+
+    # Every 8-bit RGB colour whose channels are multiples of 3, plus pure black, white and greys.
+    v = np.arange(0, 256, 3, dtype=np.uint8)
+    rgb = np.stack(np.meshgrid(v, v, v, indexing="ij"), -1).reshape(-1, 1, 3)
+    rgb = np.concatenate([rgb, np.repeat(np.arange(256, dtype=np.uint8), 3).reshape(-1, 1, 3)])
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV).astype(np.int64)
+    hb, sb, vb = 8, 3, 3
+    want = (hsv[..., 0] * hb // 180) * sb * vb + (hsv[..., 1] * sb // 256) * vb + hsv[..., 2] * vb // 256
+    got = colour_index(rgb)
+    assert got.dtype == np.int64 and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)
+    assert set(np.unique(got)) == set(range(hb * sb * vb))  # every bin reached
+
+
 def test_region_histogram_of_a_whole_images_index_is_the_crops_histogram(rng):
     # The detector converts the working image's colours once and reads each box's histogram
     # from a slice of it: the same numbers as converting the box's crop.
