@@ -124,8 +124,8 @@ def _descriptor_by_arctan2(image: np.ndarray, box) -> np.ndarray:
     """shape_descriptor's definition, one crop at a time, orientations from np.arctan2."""
     import cv2
 
-    crop = crop_square(image, box, SHAPE_SIZE, MATCH_CONTEXT)[0]
-    grey = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    grey = crop_square(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), box, SHAPE_SIZE, MATCH_CONTEXT)[0]
+    grey = grey.astype(np.float32)
     gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)
     angle = np.mod(np.arctan2(gy.astype(np.float64), gx), np.pi)
     b = np.minimum((angle * SHAPE_BINS / np.pi).astype(np.int64), SHAPE_BINS - 1)

@@ -224,15 +224,18 @@ def shape_descriptors(image: np.ndarray, boxes: np.ndarray, size: int = SHAPE_SI
                       bins: int = SHAPE_BINS, context: float = MATCH_CONTEXT) -> np.ndarray:  # fmt: skip
     """:func:`shape_descriptor` of each box of ``boxes`` ``(B, 4)``: ``(B, cells * cells * bins)``.
 
-    The crops and their gradients are made one by one; the orientations and histograms of all of
-    them together (at 64 px the per-crop numpy calls cost more than their arithmetic)."""
+    The crops (of the image in grey) and their gradients are made one by one; the orientations
+    and histograms of all of them together (at 64 px the per-crop numpy calls cost more than their
+    arithmetic)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     dim = cells * cells * bins
     if not len(boxes):
         return np.zeros((0, dim))
-    image = np.ascontiguousarray(image)
-    grey = [cv2.cvtColor(crop_square(image, b, size, context)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
-            for b in boxes]  # fmt: skip
+    # Grey first, then the crops: a third of the values to resample. Against converting each colour
+    # crop, 9% of the crops' pixels move by one or two grey levels (rounding); 14 of 580 composite and
+    # synth queries' top boxes moved, no hit or recall changed (docs/results.md).
+    image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    grey = [crop_square(image, b, size, context)[0].astype(np.float32) for b in boxes]
     gx = np.stack([cv2.Sobel(g, cv2.CV_32F, 1, 0) for g in grey])
     gy = np.stack([cv2.Sobel(g, cv2.CV_32F, 0, 1) for g in grey])
     cell = (np.arange(size) * cells // size).astype(np.int64)
