@@ -27,6 +27,7 @@ from dvmcli.detect.lite import (
     working_shape,
 )
 from dvmcli.detect.maps import (
+    HIST_BINS,
     IN_CHANNELS,
     STRIDE,
     TARGET_IN_CHANNELS,
@@ -201,7 +202,7 @@ def test_colour_index_is_the_hsv_bin_by_its_definition():
     rgb = np.stack(np.meshgrid(v, v, v, indexing="ij"), -1).reshape(-1, 1, 3)
     rgb = np.concatenate([rgb, np.repeat(np.arange(256, dtype=np.uint8), 3).reshape(-1, 1, 3)])
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV).astype(np.int64)
-    hb, sb, vb = 8, 3, 3
+    hb, sb, vb = HIST_BINS
     want = (hsv[..., 0] * hb // 180) * sb * vb + (hsv[..., 1] * sb // 256) * vb + hsv[..., 2] * vb // 256
     got = colour_index(rgb)
     assert got.dtype == np.int64 and got.shape == want.shape
