@@ -232,8 +232,9 @@ def shape_descriptors(image: np.ndarray, boxes: np.ndarray, size: int = SHAPE_SI
     if not len(boxes):
         return np.zeros((0, dim))
     # Grey first, then the crops: a third of the values to resample. Against converting each colour
-    # crop, 9% of the crops' pixels move by one or two grey levels (rounding); 14 of 580 composite and
-    # synth queries' top boxes moved, no hit or recall changed (docs/results.md).
+    # crop, 9% of the crops' pixels move by one or two grey levels (rounding); through dvm eval the
+    # composites' and tabletop scenes' hit rates stayed, the studio scenes' 0.832 -> 0.835
+    # (docs/results.md, "The same detector in less time").
     image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     grey = [crop_square(image, b, size, context)[0].astype(np.float32) for b in boxes]
     gx = np.stack([cv2.Sobel(g, cv2.CV_32F, 1, 0) for g in grey])
