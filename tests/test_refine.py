@@ -199,7 +199,9 @@ def test_second_stage_refines_and_reranks_the_best_proposals(tiny_det, tmp_path)
 
 def test_by_default_every_reported_candidate_is_refined(tiny_det):
     # The keypoint check re-ranks the best LiteConfig.match_check candidates and the result reports
-    # LiteConfig.keep: by default all of them come out of the second stage (refined and re-scored).
+    # LiteConfig.keep: by default all of them come out of the second stage (refined and re-scored)
+    # unless one of the first LiteConfig.second_stage_first is sure (here none is: the fusion weighs
+    # the first stage's probabilities, which stay below the threshold).
     cfg = LiteConfig()
     assert cfg.second_stage >= max(cfg.match_check, cfg.keep)
     img, ref_img, ref_box = _scene()
@@ -208,6 +210,7 @@ def test_by_default_every_reported_candidate_is_refined(tiny_det):
     state = {"refine." + k: v for k, v in _shifting_refiner(0.05).state_dict().items()}
     state["fuse.w"], state["fuse.b"] = torch.tensor([1.0, 0.0]), torch.tensor(0.0)
     refiner, fusion = refine_parts(state)
+    assert tiny_det.rank(feats).max() < cfg.second_stage_sure
     d = _refining_detector(tiny_det, refiner, fusion)(img, reference=ref_img, reference_box=ref_box)
     k = min(cfg.second_stage, len(order))
     assert len(d.proposals) == min(cfg.keep, len(order)) and k >= len(d.proposals)
@@ -216,11 +219,53 @@ def test_by_default_every_reported_candidate_is_refined(tiny_det):
         assert np.abs(want - np.array(q["xyxy"])).max(1).min() < 1e-6  # a refined box, not a first-stage one
 
 
+def _refined_count(d, boxes, order, width: int) -> int:
+    """How many of ``d``'s reported candidates, best first, are refined boxes (then none is)."""
+    want = _shifted(boxes[order], 0.05, width)
+    refined = [bool(np.abs(want - np.array(q["xyxy"])).max(1).min() < 1e-6) for q in d.proposals]
+    n = refined.index(False) if False in refined else len(refined)
+    assert not any(refined[n:]), refined  # the refined ones lead, the rest keep their order
+    return n
+
+
+def test_second_stage_stops_after_the_first_ones_where_one_is_sure(tiny_det):
+    img, ref_img, ref_box = _scene()
+    boxes, feats, _ = tiny_det.proposals(img, None, ref_img, ref_box)
+    order = np.argsort(-tiny_det.rank(feats), kind="stable")
+    assert len(order) >= 6
+    state = {"refine." + k: v for k, v in _shifting_refiner(0.05).state_dict().items()}
+    one_step = {}
+    for sure in (True, False):
+        # The fusion ignores both logits: every refined box gets sigmoid(+-6), sure or not.
+        state["fuse.w"], state["fuse.b"] = torch.zeros(2), torch.tensor(6.0 if sure else -6.0)
+        refiner, fusion = refine_parts(state)
+        cfg = dict(second_stage=6, second_stage_first=2, second_stage_sure=0.9, match_check=0,
+                   outline_prescreen=0.0, keep=len(order))  # fmt: skip
+        det = _refining_detector(tiny_det, refiner, fusion, **cfg)
+        d = det(img, reference=ref_img, reference_box=ref_box)
+        assert _refined_count(d, boxes, order, img.shape[1]) == (2 if sure else 6)
+        cfg["second_stage_first"] = 0  # all in one batch
+        one_step[sure] = _refining_detector(tiny_det, refiner, fusion, **cfg)(
+            img, reference=ref_img, reference_box=ref_box
+        )
+        assert _refined_count(one_step[sure], boxes, order, img.shape[1]) == 6
+        if not sure:  # both steps taken: the same boxes and scores as one batch
+            np.testing.assert_allclose([q["xyxy"] for q in d.proposals],
+                                       [q["xyxy"] for q in one_step[sure].proposals], atol=1e-6)  # fmt: skip
+            np.testing.assert_allclose([q["score"] for q in d.proposals],
+                                       [q["score"] for q in one_step[sure].proposals], rtol=1e-9)  # fmt: skip
+
+
 def test_second_stage_config_is_checked():
     with pytest.raises(ValueError, match="second_stage"):
         LiteConfig(second_stage=-1)
     with pytest.raises(ValueError, match="second_stage_passes"):
         LiteConfig(second_stage_passes=0)
+    with pytest.raises(ValueError, match="second_stage_first"):
+        LiteConfig(second_stage_first=-1)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="second_stage_sure"):
+            LiteConfig(second_stage_sure=bad)
 
 
 def test_a_broken_refinement_head_is_a_weights_error(tmp_path):

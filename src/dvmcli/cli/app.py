@@ -53,7 +53,8 @@ def estimation_options(f):
             "--second-stage",
             type=click.IntRange(0),
             help="Lite detector: its best proposals that the second stage refines on a zoomed crop, "
-            "verifies and re-ranks (default 20; 0: off).",
+            "verifies and re-ranks (default 20, the best 7 first and the rest only where none of them "
+            "is sure; 0: off).",
         ),
         _meta_option(
             "--match-check",

@@ -124,6 +124,16 @@ class LiteConfig:
     # scenes 0.510 at all three, the first 200 studio scenes 0.810 / 0.815 / 0.820.
     outline_prescreen: float = 10.0
     second_stage_passes: int = 1  # refine each box this many times (each pass re-crops around the last box)
+    # The second stage in two steps: the best this many first, and the rest of second_stage only
+    # where none of them reaches second_stage_sure (its fused probability); 0 or >= second_stage: all
+    # in one batch. Where a refined box is already sure, the ones after it rarely win, and most of
+    # a query's time goes to the crops: 58 of the first 100 studio scenes stopped after the first 7
+    # and took 355 instead of 399 ms a query on average (one thread); the temple composites, where
+    # few boxes are sure (4-6 of 60 stopped), and the tabletop scenes kept their hit rate (at 3
+    # first, two composite sets lost one each; at 0.7 and 0.6 more stopped and the composites'
+    # recall fell): docs/results.md, "Refining in two steps".
+    second_stage_first: int = 7
+    second_stage_sure: float = 0.8
     # The last look (dvmcli.detect.keymatch): the best this many candidates after the second stage are
     # re-ranked by their keypoint matches to the reference box (0: off; it needs a reference). After
     # the second stage's 20, checking 14 instead of 10 found 0.600 / 0.633 / 0.617 of the three temple
@@ -166,6 +176,10 @@ class LiteConfig:
             raise ValueError(f"match_check must be >= 0, got {self.match_check}")
         if not (np.isfinite(self.outline_prescreen) and self.outline_prescreen >= 0):
             raise ValueError(f"outline_prescreen must be a finite number >= 0, got {self.outline_prescreen}")
+        if self.second_stage_first < 0:
+            raise ValueError(f"second_stage_first must be >= 0, got {self.second_stage_first}")
+        if not 0.0 < self.second_stage_sure <= 1.0:
+            raise ValueError(f"second_stage_sure must be in (0, 1], got {self.second_stage_sure}")
         if self.second_stage < 0 or self.second_stage_passes < 1:
             raise ValueError(
                 f"second_stage must be >= 0 and second_stage_passes >= 1, got {self.second_stage}, "
@@ -759,22 +773,32 @@ class LiteDetector:
 
     def second_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
                      p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, ...]:  # fmt: skip
-        """The refinement head on the best ``LiteConfig.second_stage`` proposals (image px).
+        """The refinement head on the best ``LiteConfig.second_stage`` proposals (image px), the
+        first ``LiteConfig.second_stage_first`` of them before the rest, which are skipped where
+        one of the first reaches ``LiteConfig.second_stage_sure``.
 
         Returns the boxes with those refined, their probabilities (fused, :func:`dvmcli.detect.refine.fuse`,
         for the refined ones) and the new order: the refined ones first, by fused probability, then
         the rest as before. Unchanged where the stage is off or the weights have no refinement head.
         """
 
-        best = self.refine_best(image, reference, reference_box, boxes, order)
+        k, first = self.config.second_stage, self.config.second_stage_first
+        two_steps = 0 < first < min(k, len(order))
+        best = self.refine_best(image, reference, reference_box, boxes, order, first if two_steps else k)
         if best is None:
             return boxes, p, order
         top, refined, p_on, sim = best
-        k = len(top)
+        fused = fuse(self.fusion, p[top], p_on, sim)
+        if two_steps and fused.max() < self.config.second_stage_sure:
+            # Each box is refined and fused on its own, so the rest join the first ones unchanged.
+            more = self.refine_best(image, reference, reference_box, boxes, order[first:], k - first)
+            top, refined = np.concatenate([top, more[0]]), np.concatenate([refined, more[1]])
+            fused = np.concatenate([fused, fuse(self.fusion, p[more[0]], more[2], more[3])])
+        n = len(top)
         boxes, p = boxes.copy(), p.copy()
         boxes[top] = refined
-        p[top] = fuse(self.fusion, p[top], p_on, sim)
-        return boxes, p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[k:]])
+        p[top] = fused
+        return boxes, p, np.concatenate([top[np.argsort(-p[top], kind="stable")], order[n:]])
 
     def match_stage(self, image: np.ndarray, reference: np.ndarray, reference_box, boxes: np.ndarray,
                     p: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
