@@ -234,7 +234,6 @@ def test_second_stage_stops_after_the_first_ones_where_one_is_sure(tiny_det):
     order = np.argsort(-tiny_det.rank(feats), kind="stable")
     assert len(order) >= 6
     state = {"refine." + k: v for k, v in _shifting_refiner(0.05).state_dict().items()}
-    one_step = {}
     for sure in (True, False):
         # The fusion ignores both logits: every refined box gets sigmoid(+-6), sure or not.
         state["fuse.w"], state["fuse.b"] = torch.zeros(2), torch.tensor(6.0 if sure else -6.0)
@@ -245,15 +244,14 @@ def test_second_stage_stops_after_the_first_ones_where_one_is_sure(tiny_det):
         d = det(img, reference=ref_img, reference_box=ref_box)
         assert _refined_count(d, boxes, order, img.shape[1]) == (2 if sure else 6)
         cfg["second_stage_first"] = 0  # all in one batch
-        one_step[sure] = _refining_detector(tiny_det, refiner, fusion, **cfg)(
-            img, reference=ref_img, reference_box=ref_box
-        )
-        assert _refined_count(one_step[sure], boxes, order, img.shape[1]) == 6
+        batch_det = _refining_detector(tiny_det, refiner, fusion, **cfg)
+        one = batch_det(img, reference=ref_img, reference_box=ref_box)
+        assert _refined_count(one, boxes, order, img.shape[1]) == 6
         if not sure:  # both steps taken: the same boxes and scores as one batch
-            np.testing.assert_allclose([q["xyxy"] for q in d.proposals],
-                                       [q["xyxy"] for q in one_step[sure].proposals], atol=1e-6)  # fmt: skip
-            np.testing.assert_allclose([q["score"] for q in d.proposals],
-                                       [q["score"] for q in one_step[sure].proposals], rtol=1e-9)  # fmt: skip
+            np.testing.assert_allclose([q["xyxy"] for q in d.proposals], [q["xyxy"] for q in one.proposals],
+                                       atol=1e-6)  # fmt: skip
+            np.testing.assert_allclose([q["score"] for q in d.proposals], [q["score"] for q in one.proposals],
+                                       rtol=1e-9)  # fmt: skip
 
 
 def test_second_stage_config_is_checked():
