@@ -59,6 +59,8 @@ class PoseResult:
     K_ref: np.ndarray  # (3,3) reference intrinsics used
     ref_rotation: np.ndarray | None = None  # (3,3) R_r as given
     warnings: tuple[str, ...] = field(default=())
+    stage: str | None = None  # what produced delta_R: "xfeat", "aliked-n16", "identity", "dvmnet", ...
+    evidence: dict | None = None  # what the rotation stages saw, and why each ran or stopped
 
     @property
     def angle_deg(self) -> float:
@@ -79,6 +81,8 @@ class PoseResult:
                 "quaternion_xyzw": _floats(q),
                 "angle_deg": self.angle_deg,
                 "query_rotation": None if self.query_rotation is None else _floats(self.query_rotation),
+                "stage": self.stage,
+                "evidence": self.evidence,
             },
             "translation": {
                 "direction": _floats(t.direction),
@@ -284,7 +288,7 @@ class Estimator:
         td = time.perf_counter()
         rbox, box, detector = self._detect(pair, prompt, bbox, ref_bbox, warnings)
         tr = time.perf_counter()
-        dR, confidence, source = self._rotate(pair, rbox, box, warnings)
+        dR, confidence, source, stage, evidence = self._rotate(pair, rbox, box, warnings)
         if box.source == "detector" and box.calibrated:
             confidence *= box.score  # right only if the box is on the object
         t1 = time.perf_counter()
@@ -304,6 +308,7 @@ class Estimator:
             translation=trans, bbox=box, ref_bbox=rbox, confidence=confidence,
             timings_ms=timings if self.config.record_timings else dict.fromkeys(timings, 0.0),
             model=model, K=pair.K, K_ref=pair.K_ref, ref_rotation=R_r, warnings=tuple(warnings),
+            stage=stage, evidence=evidence,
         )  # fmt: skip
 
     def _read_pair(self, ref: ImageLike, query: ImageLike, K: Any, K_ref: Any, warnings: list[str]) -> _Pair:
@@ -379,7 +384,8 @@ class Estimator:
         return rbox, box, detector
 
     def _rotate(self, pair: _Pair, rbox: Detection, box: Detection, warnings: list[str]):
-        """Crops and the rotation backend: ``(delta_R (3, 3), confidence, source)``, finite always."""
+        """Crops and the rotation backend: ``(delta_R (3, 3), confidence, source, stage, evidence)``,
+        ``delta_R`` finite always (:class:`~dvmcli.rotation.base.RotationEstimate`)."""
         ref_crop, ref_cp = self._reference_crop(pair.ref, rbox.xyxy)
         q_crop, q_cp = self.crop(pair.query, box.xyxy)
         est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(pair.K_ref), q_cp.crop_K(pair.K))
@@ -389,7 +395,7 @@ class Estimator:
         if not np.all(np.isfinite(dR)):
             dR, confidence = np.eye(3), 0.0
             warnings.append("rotation backend returned non-finite values; identity reported")
-        return dR, confidence, est.source
+        return dR, confidence, est.source, est.stage or est.source or self.rotation.name, est.evidence
 
     def estimate_multi(
         self,

@@ -16,6 +16,8 @@ from dvmcli.cli.app import _console, _progress, cli
 @click.option("--objects", type=click.IntRange(1), default=50, show_default=True, help="Objects to render.")
 @click.option("--views", type=click.IntRange(2), default=8, show_default=True, help="Orbit views per object.")
 @click.option("--pairs-per-object", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--max-angle", type=click.FloatRange(0, 180, min_open=True), default=None,
+              help="Pairs only of views at most this many degrees apart (default: any).")  # fmt: skip
 @click.option("--size", type=click.IntRange(32, 1024), default=128, show_default=True, help="Image side, px.")
 @click.option(
     "--scenes", type=click.IntRange(0), default=0, show_default=True, help="Cluttered detector scenes."
@@ -31,12 +33,24 @@ from dvmcli.cli.app import _console, _progress, cli
                    "tabletop: photo-like 640x480 tables of 5-15 objects with shadows, occlusion "
                    "and a camera model.")  # fmt: skip
 def synth(
-    out_dir, split, objects, views, pairs_per_object, size, scenes, seed, workers, textured_share, scene_style
+    out_dir,
+    split,
+    objects,
+    views,
+    pairs_per_object,
+    max_angle,
+    size,
+    scenes,
+    seed,
+    workers,
+    textured_share,
+    scene_style,
 ) -> None:
     """Render object-centred views and cluttered scenes with exact ground truth."""
     from dvmcli.synth.dataset import SynthConfig, synthesise
 
     cfg = SynthConfig(split=split, objects=objects, views=views, pairs_per_object=pairs_per_object,
+                      max_angle_deg=max_angle,
                       size=size, scenes=scenes, seed=seed, workers=workers,
                       textured_share=textured_share, scene_style=scene_style)  # fmt: skip
     with _progress() as progress:

@@ -25,13 +25,22 @@ from dvmcli.errors import InputError
               help="A `dvm synth` folder: error of R_q with 1..--max-refs references.")  # fmt: skip
 @click.option("--max-refs", type=click.IntRange(1, 20), default=5, show_default=True,
               help="Most references per query (--references).")  # fmt: skip
-@click.option("--results", type=click.Path(path_type=Path, dir_okay=False), default=None,
-              help="Score these results instead of running the estimator.")  # fmt: skip
+@click.option("--suite", type=click.Path(path_type=Path, file_okay=False), multiple=True,
+              help="A set (a folder with pairs.jsonl and gt.jsonl) or a folder of sets; repeatable: "
+                   "one table of every set.")  # fmt: skip
+@click.option("--baseline", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="An earlier --suite report: the change per set, a Wilcoxon p and the flipped "
+                   "pairs.")  # fmt: skip
+@click.option("--markdown", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Also write the --suite tables as markdown.")  # fmt: skip
+@click.option("--results", type=click.Path(path_type=Path), default=None,
+              help="Score these results instead of running the estimator (with --suite: a folder of "
+                   "SET.jsonl).")  # fmt: skip
 @click.option("-o", "--output", type=click.Path(path_type=Path, dir_okay=False), required=True,
               help="Report JSON.")  # fmt: skip
 @click.option("--plot", type=click.Path(path_type=Path, dir_okay=False), default=None, help="Histogram PNG.")
-@click.option("--save-results", type=click.Path(path_type=Path, dir_okay=False), default=None,
-              help="Also write the estimates (JSONL).")  # fmt: skip
+@click.option("--save-results", type=click.Path(path_type=Path), default=None,
+              help="Also write the estimates (JSONL; with --suite: a folder, SET.jsonl a set).")  # fmt: skip
 @click.option(
     "--num-pairs", type=click.IntRange(1), default=100, show_default=True, help="BOP/multi-view pairs."
 )
@@ -45,18 +54,34 @@ from dvmcli.errors import InputError
 @click.option("--limit", type=click.IntRange(1), default=None, help="Only the first N pairs.")
 @click.option("--name", default=None, help="Label of the method in the report.")
 @estimation_options
-def eval_cmd(pairs, gt, bop, multiview, references, max_refs, results, output, plot, save_results, num_pairs,
-             seed, symmetric, no_boxes, compare_boxes, limit, name, weights, detector, rotation, features,
-             device, no_timings) -> None:  # fmt: skip
+def eval_cmd(pairs, gt, bop, multiview, references, max_refs, suite, baseline, markdown, results, output,
+             plot, save_results, num_pairs, seed, symmetric, no_boxes, compare_boxes, limit, name, weights,
+             detector, rotation, features, device, no_timings) -> None:  # fmt: skip
     """Score the estimator (or given results) against ground truth, beside the identity baseline."""
     from dvmcli.eval.datasets import bop_pairs, load_gt, multiview_pairs
     from dvmcli.eval.metrics import score
     from dvmcli.eval.report import plot_histogram, run_pairs, write_report
     from dvmcli.io.results import load_results
 
-    sources = [x is not None for x in (pairs, bop, multiview, references)]
+    sources = [x is not None for x in (pairs, bop, multiview, references)] + [bool(suite)]
     if sum(sources) != 1:
-        raise click.UsageError("give exactly one of --pairs (with --gt), --bop, --multiview or --references")
+        raise click.UsageError(
+            "give exactly one of --pairs (with --gt), --bop, --multiview, --references or --suite"
+        )
+    if suite:
+        if no_boxes or compare_boxes or plot is not None:
+            raise click.UsageError("--suite runs each set as given: drop --no-boxes, --compare-boxes, --plot")
+
+        def make():
+            return _estimator(weights, detector, rotation, device, no_timings, features)
+
+        _eval_suite(list(suite), baseline, markdown, results, save_results, limit, output, name, make)
+        return
+    if baseline is not None or markdown is not None:
+        raise click.UsageError("--baseline and --markdown go with --suite")
+    for opt, path in (("--results", results), ("--save-results", save_results)):
+        if path is not None and path.is_dir():
+            raise InputError(f"{opt} names a folder ({path}); without --suite it is one JSONL file")
     if references is not None:
         _eval_references(references, max_refs, num_pairs, seed, output, name,
                          _estimator(weights, detector, rotation, device, no_timings, features))  # fmt: skip
@@ -172,6 +197,72 @@ def _print_boxes(rep: dict, gt_rep: dict | None) -> None:
     if auc is not None:
         bins = ", ".join(f"{k}: {v['hit_rate']:.2f} ({v['n']})" for k, v in det["score"]["by_score"].items())
         _console().print(f"bbox.score tells hits from misses with AUROC {auc:.3f}; hit rate by score: {bins}")
+
+
+def _eval_suite(folders, baseline, markdown, results, save_results, limit, output, name, make_estimator):
+    from rich.table import Table
+
+    from dvmcli.eval import suite as S
+    from dvmcli.eval.report import write_report
+
+    sets = S.find_sets(folders)
+    base = None
+    if baseline is not None:
+        try:
+            base = json.loads(Path(baseline).read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read the baseline report {baseline}: {exc}") from exc
+        if not isinstance(base, dict) or "sets" not in base:
+            raise InputError(f"{baseline} is not a suite report (no 'sets'): make it with dvm eval --suite")
+    if results is not None and not Path(results).is_dir():
+        raise InputError(f"--results with --suite names a folder of SET.jsonl files: {results} is not one")
+    est = None if results is not None else make_estimator()
+    label = name or ("results" if est is None else est.rotation.name)
+    total = sum(len(s.rows(limit)[0]) for s in sets) if est is not None else 0
+    with _progress() as progress:
+        task = progress.add_task(f"suite {label}", total=total or None)
+
+        def tick(set_name: str, n: int):
+            progress.update(task, description=f"suite {label}: {set_name} ({n})")
+            return lambda: progress.advance(task)
+
+        parts = S.run_suite(est, sets, limit, results, save_results, tick)
+    rep = {"name": label, "sets": parts}
+    if est is not None:
+        rep["model"] = {"rotation": est.rotation.name, "weights": est.rotation.weights_name}
+    tables = [("rotation error by set, degrees (by true angle: mean / identity's mean (pairs))",
+               S.summary_rows(rep)),
+              ("confidence by set", S.calibration_rows(rep))]  # fmt: skip
+    if base is not None:
+        rep["baseline"] = {"name": base.get("name"), "file": str(baseline)}
+        rep["comparison"] = S.compare_reports(rep, base)
+        tables.append((f"against {baseline}", S.comparison_rows(rep["comparison"])))
+    write_report(rep, output)
+    con = _console()
+    if not con.is_terminal:  # a log file: wide tables whole, not folded into 80 columns
+        from rich.console import Console
+
+        con = Console(stderr=True, width=220)
+    for title, (head, rows) in tables:
+        t = Table(title=title)
+        for col in head:
+            t.add_column(col)
+        for row in rows:
+            t.add_row(*row)
+        con.print(t)
+    if base is not None:
+        flips = S.flips_markdown(rep["comparison"])
+        con.print(
+            "flipped pairs:\n" + flips if flips else "no pair flipped between an answer and the identity"
+        )
+    if markdown is not None:
+        from dvmcli.io.results import atomic_write_text
+
+        text = "".join(f"{title}\n\n" + S.markdown_table(*tab) + "\n" for title, tab in tables)
+        if base is not None:
+            text += "flipped pairs:\n\n" + (S.flips_markdown(rep["comparison"]) or "none\n")
+        atomic_write_text(markdown, text)
+    con.print(f"wrote {output}" + (f" and {markdown}" if markdown else ""))
 
 
 def _eval_references(folder: Path, max_refs: int, n: int, seed: int, output: Path, name, est) -> None:

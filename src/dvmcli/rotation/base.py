@@ -22,6 +22,12 @@ class RotationEstimate:
     confidence: float  # in [0, 1]; low means do not trust delta_R
     warnings: tuple[str, ...] = field(default=())  # why the estimate may be poor
     source: str | None = None  # which method answered, for backends that combine several
+    # The stage that produced ``delta_R``: an extractor of the matcher's cascade ("xfeat",
+    # "aliked-n16", ...), or the fallback ("identity", "dvmnet", ...); None: the backend's name.
+    stage: str | None = None
+    # What the stages saw (JSON-ready): keypoints per crop, matches, inliers, the matcher's
+    # pre-check and the cascade gate's decisions with their reasons. None: the backend keeps none.
+    evidence: dict | None = None
 
 
 class RotationBackend(Protocol):

@@ -71,9 +71,14 @@ def _network_angle_deg(R: np.ndarray) -> float:
 
 
 def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: FusionConfig) -> RotationEstimate:
-    """Pick the answer from the two estimates (``network`` None: not run), with its source."""
+    """Pick the answer from the two estimates (``network`` None: not run), with its source, the
+    stage that answered and the matcher's evidence beside the threshold it was held to."""
+    evidence = dict(matched.evidence or {})
+    evidence["fused"] = {"matcher_confidence": round(float(matched.confidence), 6),
+                         "threshold": cfg.matcher_confidence, "fallback": cfg.fallback}  # fmt: skip
     if matched.confidence >= cfg.matcher_confidence:
-        return RotationEstimate(matched.delta_R, matched.confidence, matched.warnings, "matching")
+        return RotationEstimate(matched.delta_R, matched.confidence, matched.warnings, "matching",
+                                matched.stage or "matching", evidence)  # fmt: skip
     use_network = network is not None and cfg.fallback != "identity"
     if cfg.fallback == "matches" and network is not None and network.source != "dvmnet+matches":
         why = "too few matches agree in 3-D with the voxel network"
@@ -90,11 +95,19 @@ def fuse(matched: RotationEstimate, network: RotationEstimate | None, cfg: Fusio
             network.confidence * cfg.network_confidence_scale,
             (f"feature matching was unreliable; rotation from {how}", *network.warnings),
             network.source or "dvmnet",
+            network.source or "dvmnet",
+            evidence,
         )
     else:
         why = "the fallback is the identity (--fallback network or matches asks the voxel network)"
+    evidence["fused"]["why_fallback"] = why
     return RotationEstimate(
-        np.eye(3), 0.0, (f"feature matching was unreliable and {why}; identity reported",), "identity"
+        np.eye(3),
+        0.0,
+        (f"feature matching was unreliable and {why}; identity reported",),
+        "identity",
+        "identity",
+        evidence,
     )
 
 

@@ -31,6 +31,7 @@ __all__ = [
     "MatchStats",
     "MatcherPrecheck",
     "cascade_pick",
+    "gate_reason",
     "matching_confidence",
     "second_stage_can_help",
     "working_size",
@@ -177,6 +178,21 @@ class CascadeGate:
 GATE = CascadeGate()
 
 
+def gate_reason(
+    stats: MatchStats, confidence: float, budget: int, crop_share: float, gate: CascadeGate = GATE
+) -> str | None:
+    """Why a cascade's next stage may not run after a stage that saw ``stats`` with
+    ``confidence``, in words; None where it may run (:func:`second_stage_can_help`)."""
+    if confidence >= CASCADE_STOP:
+        return f"confident: {confidence:.2f} >= {CASCADE_STOP}"
+    if crop_share < gate.min_crop_share:
+        return f"small object: crop {crop_share:.2f} of the working size < {gate.min_crop_share:g}"
+    need = gate.min_keypoint_share * budget
+    if min(stats.keypoints) < need:
+        return f"little texture: {min(stats.keypoints)} keypoints in a crop < {need:g}"
+    return None
+
+
 def second_stage_can_help(
     stats: MatchStats, confidence: float, budget: int, crop_share: float, gate: CascadeGate = GATE
 ) -> bool:
@@ -186,9 +202,7 @@ def second_stage_can_help(
     side over the full working size. A stage at least :data:`CASCADE_STOP` confident ends
     the cascade anyway.
     """
-    if confidence >= CASCADE_STOP or crop_share < gate.min_crop_share:
-        return False
-    return min(stats.keypoints) >= gate.min_keypoint_share * budget
+    return gate_reason(stats, confidence, budget, crop_share, gate) is None
 
 
 def matching_confidence(inliers: int, matches: int, fit: dict | None = None) -> float:
@@ -305,15 +319,17 @@ class FeatureMatching:
 
     def mutual_check(self, i: int, f0, f1):
         """Stage ``i``'s :class:`MatcherPrecheck` on the features its matcher would see:
-        ``(mutual matches, verdict)`` (:meth:`MatcherPrecheck.verdict`), or None where the
-        stage has no check."""
+        ``(mutual matches, verdict, counts)`` (:meth:`MatcherPrecheck.verdict`; ``counts``: how
+        many mutual and, where the rule has them, distinct matches), or None where the stage has
+        no check."""
         from dvmcli.features.matchers import mutual_neighbours  # torch: imported with the features
 
         check = self.precheck[i]
         if check is None:
             return None
         counted = mutual_neighbours(f0, f1, check.floors)
-        return counted[0], check.verdict(*(len(m) for m in counted))
+        counts = tuple(len(m) for m in counted)
+        return counted[0], check.verdict(*counts), counts
 
     def matcher_points(self, i: int, f0, f1, verdict: str | None):
         """The features stage ``i``'s matcher sees after its check's ``verdict``: the
@@ -324,16 +340,24 @@ class FeatureMatching:
         return f0, f1
 
     def _stage(self, i: int, ref_crop, query_crop, K_ref, K_query):
+        """One cascade stage: ``(solution or None, confidence, MatchStats, matches, record)``;
+        ``record`` is the stage's evidence for the result (JSON-ready)."""
         extractor, matcher = self.stage(i)
         f0, f1 = self._extract(extractor, ref_crop), self._extract(extractor, query_crop)
         n_kp = (len(f0), len(f1))  # what was extracted: the gate's evidence of texture
         k = self.match_keypoints[i]
         f0, f1 = f0.strongest(k), f1.strongest(k)
         checked = self.mutual_check(i, f0, f1)
+        rec = {"features": self._stage_names[i][0], "matcher": self._stage_names[i][1],
+               "keypoints": list(n_kp), "precheck": None}  # fmt: skip
+        if checked is not None:
+            names = ("mutual", "distinct")
+            rec["precheck"] = {"verdict": checked[1], **dict(zip(names, checked[2], strict=False))}
         if checked is not None and checked[1] == "skip":
             mnn = checked[0]
             pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
-            return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts
+            rec.update(matched_points=[0, 0], matches=len(mnn), inliers=0, model="precheck", confidence=0.0)
+            return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts, rec
         f0, f1 = self.matcher_points(i, f0, f1, None if checked is None else checked[1])
         m = matcher(f0, f1)
         sol = None
@@ -343,8 +367,12 @@ class FeatureMatching:
         if sol is not None and not np.all(np.isfinite(sol.R)):
             sol = None
         conf = 0.0 if sol is None else matching_confidence(sol.n_inliers, len(m))
-        return sol, conf, MatchStats(n_kp, len(m), 0 if sol is None else sol.n_inliers,
-                                     "none" if sol is None else sol.model), (p0, p1)  # fmt: skip
+        stats = MatchStats(
+            n_kp, len(m), 0 if sol is None else sol.n_inliers, "none" if sol is None else sol.model
+        )
+        rec.update(matched_points=[len(f0), len(f1)], matches=stats.matches, inliers=stats.inliers,
+                   model=stats.model, confidence=round(conf, 6))  # fmt: skip
+        return sol, conf, stats, (p0, p1), rec
 
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
         return self.estimate(ref_crop, query_crop, K_ref, K_query)[0]
@@ -354,15 +382,26 @@ class FeatureMatching:
         ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
 
         share = min(ref_crop.shape[0], query_crop.shape[0]) / self.input_size  # of the full working size
+        stages, gates = [], []
+        evidence = {"crop_px": [int(ref_crop.shape[0]), int(query_crop.shape[0])],
+                    "stages": stages, "gate": gates}  # fmt: skip
 
         def runs():
             for i in range(len(self.stages)):
                 run = self._stage(i, ref_crop, query_crop, K_ref, K_query)
+                stages.append(run[4])
+                last = i + 1 == len(self.stages)
+                # Recorded before the yield: cascade_pick stops consuming at a confident stage.
+                why = None if last else gate_reason(run[2], run[1], self.max_keypoints, share, self.gate)
+                if not last:
+                    gates.append({"after": run[4]["features"], "next": self._stage_names[i + 1][0],
+                                  "runs": why is None,
+                                  "why": why or "unsure, textured and large enough"})  # fmt: skip
                 yield run
-                if not second_stage_can_help(run[2], run[1], self.max_keypoints, share, self.gate):
+                if last or why is not None:
                     return
 
-        sol, conf, self.last_stats, pts = cascade_pick(runs(), lambda run: run[1])
+        sol, conf, self.last_stats, pts, rec = cascade_pick(runs(), lambda run: run[1])
         if sol is None:
             st = self.last_stats
             if st.model == "precheck":
@@ -371,6 +410,8 @@ class FeatureMatching:
                 why = f"only {st.matches} feature matches"
             else:
                 why = "no consistent two-view geometry"
-            return RotationEstimate(np.eye(3), 0.0, (f"{why}; rotation unknown",)), pts
+            evidence["best_stage"] = None
+            return RotationEstimate(np.eye(3), 0.0, (f"{why}; rotation unknown",), evidence=evidence), pts
+        evidence["best_stage"] = rec["features"]
         warns = ("few consistent matches; rotation unreliable",) if conf < 0.3 else ()
-        return RotationEstimate(sol.R, conf, warns), pts
+        return RotationEstimate(sol.R, conf, warns, stage=rec["features"], evidence=evidence), pts

@@ -68,6 +68,9 @@ class SynthConfig:
     objects: int = 50  # number of objects drawn from the split
     views: int = 8  # orbit views per object
     pairs_per_object: int = 8  # (ref, query) pairs per object in pairs.jsonl
+    # Pairs only of views at most this many degrees of relative rotation apart (None: any). Uniform
+    # pairs average ~97 deg, where no matcher answers, so near-view losses drown in them.
+    max_angle_deg: float | None = None
     size: int = 128  # image side, pixels (square images)
     scenes: int = 0  # cluttered detector scenes
     seed: int = 0  # everything follows from this
@@ -82,6 +85,8 @@ class SynthConfig:
     scene_style: str = "studio"
 
     def __post_init__(self) -> None:
+        if self.max_angle_deg is not None and not 0 < self.max_angle_deg <= 180:
+            raise ValueError(f"max_angle_deg must be in (0, 180], got {self.max_angle_deg}")
         if self.scene_style not in SCENE_STYLES:
             raise ValueError(f"unknown scene style {self.scene_style!r}; valid: {', '.join(SCENE_STYLES)}")
 
@@ -615,6 +620,25 @@ def select_objects(cfg: SynthConfig, cache: Path) -> list[MeshAsset]:
     return assets[: cfg.objects]
 
 
+def relative_angle_deg(R_a, R_b) -> float:
+    """Geodesic angle of ``R_b R_a^T``, degrees (``(3, 3)`` rotations)."""
+    c = (np.trace(np.asarray(R_b) @ np.asarray(R_a).T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _view_pairs(views: list[dict], cfg: SynthConfig, rng: np.random.Generator) -> list[tuple[int, int]]:
+    """``cfg.pairs_per_object`` ordered ``(ref, query)`` view indices. Without an angle limit, each
+    pair is drawn independently (so repeats are possible, as always); with one, distinct pairs are
+    drawn from those within ``cfg.max_angle_deg`` (fewer where fewer exist)."""
+    if cfg.max_angle_deg is None:
+        return [tuple(int(v) for v in rng.choice(len(views), 2, replace=False))
+                for _ in range(cfg.pairs_per_object)]  # fmt: skip
+    ok = [(i, j) for i in range(len(views)) for j in range(len(views))
+          if i != j and relative_angle_deg(views[i]["R"], views[j]["R"]) <= cfg.max_angle_deg]  # fmt: skip
+    pick = rng.permutation(len(ok))[: cfg.pairs_per_object]
+    return [ok[int(n)] for n in pick]
+
+
 def make_pairs(rows: list[dict], cfg: SynthConfig) -> tuple[list[dict], list[dict]]:
     """Pairs of views of one object, with the contract's fields and their truth."""
     by_obj: dict[str, list[dict]] = {}
@@ -626,9 +650,8 @@ def make_pairs(rows: list[dict], cfg: SynthConfig) -> tuple[list[dict], list[dic
         if len(views) < 2:
             continue
         rng = np.random.default_rng([cfg.seed, 3, sum(map(ord, obj))])
-        for k in range(cfg.pairs_per_object):
-            i, j = rng.choice(len(views), 2, replace=False)
-            a, b = views[int(i)], views[int(j)]
+        for k, (i, j) in enumerate(_view_pairs(views, cfg, rng)):
+            a, b = views[i], views[j]
             pid = f"{obj}-{k:02d}"
             R_r, R_q = np.asarray(a["R"]), np.asarray(b["R"])
             prompt = a.get("prompt") or obj
