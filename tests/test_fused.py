@@ -439,3 +439,41 @@ def test_a_shared_reference_file_is_read_and_cut_once(tmp_path, monkeypatch):
     assert reads.count(str(ref)) == 2
     with pytest.raises(api.InputError, match="image not found"):
         e(tmp_path / "missing.png", duck / "query.png", **kw)
+
+
+@needs_wheels
+def test_every_result_says_which_stage_answered_and_why(tmp_path):
+    mug = EXAMPLES / "mug"
+    args = ["estimate", str(mug / "ref.png"), str(mug / "query.png"), "--K", str(mug / "K.json"),
+            "--bbox", "99,65,209,191", "--ref-bbox", "94,64,217,190"]  # fmt: skip
+    out = CliRunner().invoke(cli, args)
+    assert out.exit_code == 0, out.output
+    rot = json.loads(out.stdout)["rotation"]
+    ev = rot["evidence"]
+    assert rot["stage"] == "xfeat" and ev["best_stage"] == "xfeat"
+    first = ev["stages"][0]
+    assert first["features"] == "xfeat" and first["keypoints"] == [1024, 1024]
+    assert first["precheck"]["verdict"] in ("run", "easy") and first["precheck"]["mutual"] > 0
+    assert first["inliers"] <= first["matches"] and first["confidence"] >= ev["fused"]["threshold"]
+    # the cascade stopped: the gate says so, and why
+    assert ev["gate"] == [{"after": "xfeat", "next": "aliked-n16", "runs": False,
+                           "why": f"confident: {first['confidence']:.2f} >= 0.4"}]  # fmt: skip
+    # a plain object: the identity, with the matcher's evidence and the fallback's reason
+    duck = EXAMPLES / "duck"
+    out = CliRunner().invoke(cli, ["estimate", str(duck / "ref.png"), str(duck / "query.png"),
+                                   "--K", str(duck / "K.json"), "--bbox", "116,49,247,171"])  # fmt: skip
+    rot = json.loads(out.stdout)["rotation"]
+    assert rot["stage"] == "identity" and rot["evidence"]["fused"]["why_fallback"]
+    assert rot["evidence"]["stages"][0]["confidence"] < rot["evidence"]["fused"]["threshold"]
+
+
+def test_the_gate_says_why_it_stops():
+    from dvmcli.rotation.matching import MatchStats, gate_reason
+
+    full = MatchStats((1024, 1024), 30, 12, "essential")
+    assert gate_reason(full, 0.05, 1024, 1.0) is None
+    assert gate_reason(full, 0.5, 1024, 1.0).startswith("confident")
+    assert gate_reason(full, 0.05, 1024, 0.5).startswith("small object")
+    assert gate_reason(MatchStats((1024, 300), 0, 0, "none"), 0.0, 1024, 1.0).startswith(
+        "little texture: 300"
+    )
