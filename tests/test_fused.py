@@ -238,10 +238,12 @@ def test_the_first_stage_matches_its_best_points_and_the_gate_reads_all_it_extra
 
 
 @needs_wheels
-def test_the_learned_matcher_is_skipped_where_plain_mutual_matches_are_too_few():
+def test_a_precheck_skips_the_learned_matcher_where_plain_mutual_matches_are_too_few():
     from dvmcli.rotation.matching import FeatureMatching, MatcherPrecheck
 
-    assert [c.min_matches for c in FeatureMatching(features="xfeat,aliked-n16").precheck] == [50, 10]
+    # the default never skips: only XFeat's easy-pair rule reads the counts
+    default = FeatureMatching(features="xfeat,aliked-n16").precheck
+    assert default[0].min_matches == 0 and default[0].distinct_similarity is None and default[1] is None
     assert FeatureMatching(features="xfeat", matcher="mnn").precheck == [None]  # nothing to skip
     K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
     img = textured(256, seed=6)
@@ -257,8 +259,12 @@ def test_the_learned_matcher_is_skipped_where_plain_mutual_matches_are_too_few()
     calls = spied(be)
     # every point its own match: an easy pair, on which LighterGlue sees only the 512 best points
     assert be(img, img.copy(), K, K).confidence > 0.9 and calls == [512]
-    out = be(img, other, K, K)  # unrelated images: too few clear mutual matches to run LighterGlue
-    assert len(calls) == 1 and out.confidence == 0.0 and be.last_stats.model == "precheck"
+    be(img, other, K, K)  # unrelated images: the default still runs LighterGlue
+    assert calls == [512, 768] and be.last_stats.model != "precheck"
+    be = FeatureMatching(features="xfeat", precheck={"xfeat": MatcherPrecheck(0.8, 50)})
+    calls = spied(be)
+    out = be(img, other, K, K)  # with a floor: too few clear mutual matches to run LighterGlue
+    assert calls == [] and out.confidence == 0.0 and be.last_stats.model == "precheck"
     assert be.last_stats.matches < 50 and "clear descriptor matches" in out.warnings[0]
     _, (p0, p1) = be.estimate(img, other, K, K)  # the mutual matches stand in as the tentative ones
     assert len(p0) == len(p1) == be.last_stats.matches

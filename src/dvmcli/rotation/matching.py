@@ -91,30 +91,19 @@ class MatcherPrecheck:
         return "run"
 
 
-# Per extractor (not listed: never skipped). Chosen with scripts/matcher_precheck_probe.py on the
-# real and synth validation sets (docs/results.md, "When the matcher is skipped"): LighterGlue on
-# XFeat's 768 best points reached the fused default's confidence on no pair with fewer than 50
-# mutual neighbours at cosine >= 0.8 (the fewest of a pair it answered: 59); LightGlue on ALIKED
-# answered no pair with fewer than 10 at cosine >= 0.7 (the fewest it answered: 13). Skipping there
-# left every set's mean error as it was; one more (60, 15) cost 0.47 deg on the textured synth
-# test split, 1.6 on fox. Where XFeat has at least 250 (easy pairs: most of temple's), LighterGlue
-# on its 512 best points gave the answers of 768 (replayed means within 0.1 deg on every set) at
-# about half the matcher's cost; from 150 down it began to cost fox 0.2 deg and co3d-apple more
-# second-stage runs.
-# The distinct witness (docs/results.md, "Distinct matches"): of the mutual neighbours at a looser
-# cosine, those whose nearest is clearly nearer than their second nearest (Lowe's ratio on
-# distances). LighterGlue ran on most untextured synth pairs (their flat or repeated patches pass
-# the 0.8 count) and answered almost none; with XFeat's at cosine 0.7, ratio 0.95, the fewest of
-# a pair whose answer the default kept within 15 deg were 31 (textured synth test split; 41 on
-# its val split, 61 on the real photos), so under 25 the matcher is skipped: LighterGlue ran on
-# 26-66% fewer plain synth pairs and 21% fewer textured ones. ALIKED's at cosine 0.6, ratio 0.9:
-# the fewest such answers 12, so under 8 LightGlue is skipped. End to end (`dvm eval`) every set's
-# mean error stayed, but textured val's (90.64 -> 90.70 deg: one second-stage answer skipped).
+# Per extractor (not listed: never checked). The learned matchers are never skipped: counts of
+# plain mutual nearest neighbours (XFeat under 50 at cosine 0.8, ALIKED under 10 at 0.7) and of
+# distinct ones (Lowe's ratio) once skipped LighterGlue and LightGlue where they "would not have
+# been trusted", chosen where they lost nothing on fox, temple and co3d-apple. On the whole suite
+# (`dvm eval --suite`, docs/results.md "The suite") they lost confident, correct answers: ALIKED's
+# mutual neighbours at 0.7 were 0-9 on pairs where LightGlue answered within 1.5-8 deg (bottle01
+# lost six such answers, 5.2 deg of its mean; minicar three, 1.6 deg). Only the easy-pair rule
+# stays: where XFeat's 768 best points have at least 250 mutual neighbours at cosine 0.8 (most of
+# temple's pairs), LighterGlue sees the 512 best, the same answers at about half its cost; on the
+# suite no pair flipped with it and every set's mean moved by at most 0.17 deg.
 _PRECHECK = {
-    "xfeat": MatcherPrecheck(0.8, 50, easy_matches=250, easy_keypoints=512,
-                             distinct_similarity=0.7, distinct_ratio=0.95, min_distinct=25),
-    "aliked-n16": MatcherPrecheck(0.7, 10, distinct_similarity=0.6, distinct_ratio=0.9, min_distinct=8),
-}  # fmt: skip
+    "xfeat": MatcherPrecheck(0.8, 0, easy_matches=250, easy_keypoints=512),
+}
 
 # P(error < 15 deg) = sigmoid(a * log(1 + inliers) + b * inlier_share + c): a logistic
 # regression on the synth validation split (1,000 pairs of train-split objects at 128
@@ -356,7 +345,14 @@ class FeatureMatching:
         if checked is not None and checked[1] == "skip":
             mnn = checked[0]
             pts = (f0.keypoints[mnn.idx0], f1.keypoints[mnn.idx1])
-            rec.update(matched_points=[0, 0], matches=len(mnn), inliers=0, model="precheck", confidence=0.0)
+            rec.update(
+                matched_points=[0, 0],
+                matches=len(mnn),
+                inliers=0,
+                model="precheck",
+                confidence=0.0,
+                matrix=None,
+            )
             return None, 0.0, MatchStats(n_kp, len(mnn), 0, "precheck"), pts, rec
         f0, f1 = self.matcher_points(i, f0, f1, None if checked is None else checked[1])
         m = matcher(f0, f1)
@@ -372,6 +368,8 @@ class FeatureMatching:
         )
         rec.update(matched_points=[len(f0), len(f1)], matches=stats.matches, inliers=stats.inliers,
                    model=stats.model, confidence=round(conf, 6))  # fmt: skip
+        # Each stage's own answer, so a cascade or threshold change can be replayed from results.
+        rec["matrix"] = None if sol is None else np.round(sol.R, 7).tolist()
         return sol, conf, stats, (p0, p1), rec
 
     def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
