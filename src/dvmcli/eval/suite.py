@@ -146,15 +146,21 @@ def score_set(name: str, results: list[dict], gts: list[dict]) -> dict:
     }
 
 
+SAME_DEG = 1e-3  # errors closer than this are the same answer (reports round them)
+
+
 def _wilcoxon(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Two-sided p of a paired Wilcoxon signed-rank test (1.0 where nothing changed)."""
+    """Two-sided p of a paired Wilcoxon signed-rank test on the pairs whose error changed by
+    more than :data:`SAME_DEG` (1.0 where none did)."""
     from scipy.stats import wilcoxon
 
     if len(a) == 0:
         return None
-    if np.allclose(a, b, atol=1e-9):
+    d = b - a
+    d = d[np.abs(d) > SAME_DEG]
+    if len(d) == 0:
         return 1.0
-    return float(wilcoxon(a, b).pvalue)
+    return float(wilcoxon(d).pvalue)
 
 
 def _flip(before: dict, after: dict) -> dict:
