@@ -4,12 +4,14 @@
 
 For each pair (its boxes; the whole images where it has none) it times, in
 milliseconds: the two crops (cut and resize, at the size the default chooses
-for each object), XFeat on each crop, the mutual-neighbour check that decides
-whether LighterGlue runs (``MatcherPrecheck``), LighterGlue, the two-view
-solver, the gate, and, where the gate lets it run, ALIKED-N16, its check,
-LightGlue and the solver again; the fused decision last. Every step runs on
-every pair, so a matcher is also timed where its check skips it and the second
-stage where the gate does (their shares of the pairs are given). Prints the
+for each object), XFeat on each crop, the mutual-neighbour count of a stage's
+``MatcherPrecheck`` (the default's decides only how many points LighterGlue
+sees on an easy pair; a check given a floor may also skip the matcher),
+LighterGlue, the two-view solver, the gate, and, where the gate lets it run,
+ALIKED-N16, LightGlue and the solver again; the fused decision last. Every
+step runs on every pair, so a matcher is also timed where a check would skip
+it and the second stage where the gate does (their shares of the pairs are
+given). Prints the
 median of each step per file, and what the default's rotation stage costs (the
 sum of the steps it would run).
 """
