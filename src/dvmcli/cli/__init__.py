@@ -6,7 +6,7 @@ are still written); 2 bad usage or bad input. Errors are one line on stderr.
 
 from __future__ import annotations
 
-from dvmcli.cli import batch, data, estimate, evaluate, tools, training  # noqa: F401  (they add the commands)
+from dvmcli.cli import batch, data, estimate, evaluate, serve, tools, training  # noqa: F401  (they add the commands)
 from dvmcli.cli.app import cli
 
 __all__ = ["cli", "main"]

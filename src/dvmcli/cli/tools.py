@@ -7,7 +7,6 @@ from pathlib import Path
 
 import click
 
-from dvmcli import __version__
 from dvmcli.cli.app import _estimator, cli, estimation_options
 from dvmcli.errors import InputError
 
@@ -215,38 +214,9 @@ def bench(
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def info(as_json: bool) -> None:
     """Versions, backends and bundled weights."""
-    import platform
+    from dvmcli.about import describe_installation
 
-    import cv2
-    import numpy
-    import torch
-
-    from dvmcli.detect import DETECTORS
-    from dvmcli.detect import register_builtin_backends as register_detectors
-    from dvmcli.features import EXTRACTORS, MATCHERS
-    from dvmcli.features import register_builtin_backends as register_features
-    from dvmcli.features.sources import describe_sources
-    from dvmcli.rotation import ROTATIONS, register_builtin_backends
-    from dvmcli.weights import bundled_weights, sha256_file
-
-    register_builtin_backends()
-    register_features()
-    register_detectors()
-
-    data = {
-        "dvmcli": __version__,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": numpy.__version__,
-        "opencv": cv2.__version__,
-        "cuda_available": torch.cuda.is_available(),
-        "rotation_backends": ROTATIONS.describe(),
-        "detectors": DETECTORS.describe(),
-        "feature_extractors": EXTRACTORS.describe(),
-        "feature_matchers": MATCHERS.describe(),
-        "feature_weights": describe_sources(),
-        "weights": {n: {"path": str(p), "sha256": sha256_file(p)} for n, p in bundled_weights().items()},
-    }
+    data = describe_installation()
     if as_json:
         click.echo(json.dumps(data, indent=2))
         return

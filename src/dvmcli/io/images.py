@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 from dvmcli.errors import InputError
 from dvmcli.io.paths import exists, is_dir
 
-__all__ = ["MIN_SIDE", "load_image", "to_rgb8"]
+__all__ = ["MIN_SIDE", "decode_image", "load_image", "to_rgb8"]
 
 MIN_SIDE = 8  # pixels; smaller images cannot hold a detectable object
 MAX_PIXELS = 200_000_000  # refuse decompression bombs beyond this
@@ -58,20 +59,37 @@ def load_image(path: str | Path) -> np.ndarray:
         raise InputError(f"image path is a folder, not a file: {p}")
     if p.stat().st_size == 0:
         raise InputError(f"image file is empty: {p}")
+    return _decode(p, str(p))
+
+
+def decode_image(data: bytes, name: str = "image") -> np.ndarray:
+    """Encoded image bytes (any format PIL reads) as ``(H, W, 3)`` uint8 RGB, as
+    :func:`load_image` reads a file; ``name`` names the input in errors.
+
+    Raises:
+        InputError: empty, truncated or undecodable data, or an image smaller than
+            ``MIN_SIDE`` pixels on a side.
+    """
+    if not data:
+        raise InputError(f"{name} is empty")
+    return _decode(io.BytesIO(data), name)
+
+
+def _decode(source, name: str) -> np.ndarray:
     try:
-        with Image.open(p) as img:
+        with Image.open(source) as img:
             if img.width * img.height > MAX_PIXELS:
-                raise InputError(f"image too large ({img.width}x{img.height}): {p}")
+                raise InputError(f"image too large ({img.width}x{img.height}): {name}")
             img.load()
             img = ImageOps.exif_transpose(img)
             arr = to_rgb8(img)
     except InputError:
         raise
     except UnidentifiedImageError:
-        raise InputError(f"not a readable image (unknown format): {p}") from None
+        raise InputError(f"not a readable image (unknown format): {name}") from None
     except (OSError, SyntaxError, ValueError) as exc:
-        raise InputError(f"cannot decode image {p}: {exc}") from None
+        raise InputError(f"cannot decode image {name}: {exc}") from None
     h, w = arr.shape[:2]
     if min(h, w) < MIN_SIDE:
-        raise InputError(f"image is {w}x{h} pixels, smaller than {MIN_SIDE} on a side: {p}")
+        raise InputError(f"image is {w}x{h} pixels, smaller than {MIN_SIDE} on a side: {name}")
     return np.array(arr, dtype=np.uint8, order="C")  # a writable copy
