@@ -313,3 +313,17 @@ def test_the_page_shows_the_overlay_in_a_real_browser(tmp_path):
         driver.quit()
         proc.terminate()
         proc.wait(20)
+
+
+def test_the_upload_limit_is_counted_while_reading_without_a_content_length():
+    def body():  # streamed: no Content-Length for the limit to read up front
+        yield b'--x\r\nContent-Disposition: form-data; name="ref"; filename="r.png"\r\n\r\n'
+        for _ in range(20):
+            yield b"\0" * 10_000
+
+    with TestClient(create_app(Never, ServeConfig(max_upload_bytes=50_000))) as client:
+        r = client.post(
+            "/v1/estimate", content=body(), headers={"content-type": "multipart/form-data; boundary=x"}
+        )
+        assert r.status_code == 413 and "limit" in r.json()["error"]
+        assert client.get("/healthz").status_code == 200
