@@ -153,3 +153,17 @@ def test_baselines_and_markdown_need_a_suite(tmp_path):
     out = CliRunner().invoke(cli, ["eval", "--pairs", "p.jsonl", "--gt", "g.jsonl", "--markdown", "m.md",
                                    "-o", str(tmp_path / "o.json")])  # fmt: skip
     assert out.exit_code == 2 and "go with --suite" in out.output
+
+
+def test_the_committed_report_of_the_default_is_a_suite_baseline():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "suite-default.json"
+    rep = json.loads(path.read_text())
+    names = {s["name"] for s in rep["sets"]}
+    assert {"fox", "temple", "co3d-apple", "bottle01", "synth-plain-small", "synth-textured-large"} <= names
+    for s in rep["sets"]:
+        assert s["method"]["n"] == len(s["per_pair"]) > 0
+        assert {"id", "angle_deg", "error_deg", "stage", "confidence"} <= set(s["per_pair"][0])
+    same = compare_reports(rep, rep)
+    assert all(
+        c["delta_mean_deg"] == 0 and not c["to_identity"] and c["wilcoxon_p"] == 1.0 for c in same.values()
+    )
