@@ -221,13 +221,13 @@ def create_app(make_estimator: Callable[[], Any], config: ServeConfig | None = N
             for name in form.keys():
                 if name not in FIELDS:
                     raise _FieldError(name, f"unknown field {name!r}; valid: {', '.join(FIELDS)}")
+            from dvmcli.io.images import decode_image
+
             images = {}
             for name in ("ref", "query"):
                 part = form.get(name)
                 if not isinstance(part, UploadFile):
                     raise _FieldError(name, f"'{name}' must be an image file (multipart upload)")
-                from dvmcli.io.images import decode_image
-
                 images[name] = _field(name, decode_image, await part.read(), name)
             kw, overlay = _parse_fields(form)
         except _FieldError as exc:
