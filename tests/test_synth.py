@@ -172,7 +172,8 @@ def test_train_split_has_named_and_composed_objects_the_test_split_lacks(tmp_pat
 def test_pairs_keep_within_the_angle_limit():
     from scipy.spatial.transform import Rotation
 
-    from dvmcli.synth.dataset import make_pairs, relative_angle_deg
+    from dvmcli.eval.metrics import rotation_error_deg
+    from dvmcli.synth.dataset import make_pairs
 
     # one object, views about the y axis at 0, 40, 80, ..., 320 deg
     views = [{"object": "o", "image": f"{v}.png", "mask": f"{v}_m.png", "K": np.eye(3).tolist(),
@@ -180,11 +181,11 @@ def test_pairs_keep_within_the_angle_limit():
               "R": Rotation.from_euler("y", 40 * v, degrees=True).as_matrix().tolist()}
              for v in range(9)]  # fmt: skip
     pairs, gts = make_pairs(views, SynthConfig(pairs_per_object=50, max_angle_deg=85))
-    angles = [relative_angle_deg(np.eye(3), g["R_delta"]) for g in gts]
+    angles = [rotation_error_deg(g["R_delta"], np.eye(3)) for g in gts]
     # 9 views, each with two neighbours at 40 and two at 80 deg: 36 ordered pairs within 85
     assert len(pairs) == 36 and max(angles) <= 85 and len({(p["ref"], p["query"]) for p in pairs}) == 36
     few = make_pairs(views, SynthConfig(pairs_per_object=5, max_angle_deg=45))[1]
-    assert len(few) == 5 and all(abs(relative_angle_deg(np.eye(3), g["R_delta"]) - 40) < 1e-6 for g in few)
+    assert len(few) == 5 and all(abs(rotation_error_deg(g["R_delta"], np.eye(3)) - 40) < 1e-6 for g in few)
     assert len(make_pairs(views, SynthConfig(pairs_per_object=7))[0]) == 7  # no limit: as many as asked
     with pytest.raises(ValueError, match="max_angle_deg"):
         SynthConfig(max_angle_deg=0)

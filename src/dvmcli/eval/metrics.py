@@ -14,7 +14,8 @@ import torch
 from dvmcli.geometry import geodesic_angle_deg
 
 __all__ = [
-    "box_iou", "ranked_boxes", "rotation_error_deg", "score", "summarise", "symmetric_rotation_error_deg",
+    "ANGLE_BIN_NAMES", "box_iou", "by_angle", "ranked_boxes", "rotation_error_deg", "score", "summarise",
+    "symmetric_rotation_error_deg",
 ]  # fmt: skip
 
 
@@ -64,15 +65,23 @@ def summarise(errors) -> dict:
 ANGLE_BINS = (0, 30, 60, 90, 120, 180.001)  # degrees of the true relative rotation
 
 
-def _by_angle(paired: list[tuple[float, float]]) -> dict:
-    """Method error per bin of the true rotation angle (the identity's error is the angle)."""
+# Labels of ANGLE_BINS, in order ("0-30", ..., "120-180").
+ANGLE_BIN_NAMES = tuple(
+    f"{lo:g}-{min(hi, 180):g}" for lo, hi in zip(ANGLE_BINS[:-1], ANGLE_BINS[1:], strict=True)
+)
+
+
+def by_angle(paired: list[tuple[float, float]]) -> dict:
+    """Method error per bin of the true rotation angle, ``{(true angle, error)}`` in degrees
+    (the identity's error is the angle); bins without pairs are left out."""
     out = {}
-    for lo, hi in zip(ANGLE_BINS[:-1], ANGLE_BINS[1:], strict=True):
+    for name, lo, hi in zip(ANGLE_BIN_NAMES, ANGLE_BINS[:-1], ANGLE_BINS[1:], strict=True):
         sel = [(a, e) for a, e in paired if lo <= a < hi]
         if sel:
-            out[f"{lo:g}-{min(hi, 180):g}"] = {
+            out[name] = {
                 "n": len(sel),
                 "mean_deg": float(np.mean([e for _, e in sel])),
+                "median_deg": float(np.median([e for _, e in sel])),
                 "identity_mean_deg": float(np.mean([a for a, _ in sel])),
             }
     return out
@@ -235,7 +244,7 @@ def score(results: list[dict], gts: list[dict], symmetric: str = "ignore") -> di
         "translation_direction_deg": summarise(tdir) if tdir else None,
         "detection": _detection_report(boxes),
         "per_object": {k: summarise(v) for k, v in sorted(per_obj.items())},
-        "by_true_angle": _by_angle(paired),
+        "by_true_angle": by_angle(paired),
         "confidence": _confidence_report(confs, method),
         "errors_deg": method,
         "identity_errors_deg": identity,

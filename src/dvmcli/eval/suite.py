@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dvmcli.errors import InputError
-from dvmcli.eval.metrics import ANGLE_BINS, auroc, rotation_error_deg, summarise
+from dvmcli.eval.metrics import ANGLE_BIN_NAMES, auroc, by_angle, rotation_error_deg, summarise
 
 __all__ = ["SuiteSet", "compare_reports", "find_sets", "markdown_table", "score_set", "summary_rows"]
 
@@ -83,20 +83,6 @@ def stage_of(result: dict) -> str:
     )
 
 
-def _bins(pairs: list[dict]) -> dict:
-    out = {}
-    for lo, hi in zip(ANGLE_BINS[:-1], ANGLE_BINS[1:], strict=True):
-        sel = [p for p in pairs if lo <= p["angle_deg"] < hi]
-        if sel:
-            out[f"{lo:g}-{min(hi, 180):g}"] = {
-                "n": len(sel),
-                "mean_deg": float(np.mean([p["error_deg"] for p in sel])),
-                "median_deg": float(np.median([p["error_deg"] for p in sel])),
-                "identity_mean_deg": float(np.mean([p["angle_deg"] for p in sel])),
-            }
-    return out
-
-
 def _calibration(pairs: list[dict]) -> dict:
     """AUROC of the confidence for error < GOOD against error > BAD, and the error of the pairs
     that got an answer (anything but the identity) beside the identity's on the same pairs."""
@@ -139,7 +125,7 @@ def score_set(name: str, results: list[dict], gts: list[dict]) -> dict:
         "method": summarise(p["error_deg"] for p in pairs),
         "identity": summarise(p["angle_deg"] for p in pairs),
         "rotation_ms_median": float(np.median(times)) if times else None,
-        "by_true_angle": _bins(pairs),
+        "by_true_angle": by_angle([(p["angle_deg"], p["error_deg"]) for p in pairs]),
         "calibration": _calibration(pairs),
         "stages": {s: sum(p["stage"] == s for p in pairs) for s in sorted({p["stage"] for p in pairs})},
         "per_pair": pairs,
@@ -233,20 +219,19 @@ def _f(v, fmt=".1f") -> str:
     return "-" if v is None else f"{v:{fmt}}"
 
 
-BIN_NAMES = tuple(f"{lo:g}-{min(hi, 180):g}" for lo, hi in zip(ANGLE_BINS[:-1], ANGLE_BINS[1:], strict=True))
 COLUMNS = ("set", "pairs", "mean", "median", "acc@15", "acc@30", "identity mean", "rot ms")
 
 
 def summary_rows(report: dict) -> tuple[list[str], list[list[str]]]:
     """The suite table: a row a set, each angle bin as ``mean / identity's mean (pairs)``."""
-    head = [*COLUMNS, *(f"{b} deg" for b in BIN_NAMES)]
+    head = [*COLUMNS, *(f"{b} deg" for b in ANGLE_BIN_NAMES)]
     rows = []
     for s in report["sets"]:
         m, i = s["method"], s["identity"]
         bins = [
             "-" if b not in s["by_true_angle"] else
             "{mean_deg:.1f} / {identity_mean_deg:.1f} ({n})".format(**s["by_true_angle"][b])
-            for b in BIN_NAMES
+            for b in ANGLE_BIN_NAMES
         ]  # fmt: skip
         rows.append([s["name"], str(m["n"]) + (f" ({s['failures']} failed)" if s["failures"] else ""),
                      _f(m["mean_deg"]), _f(m["median_deg"]), _f(m["acc15"], ".2f"), _f(m["acc30"], ".2f"),

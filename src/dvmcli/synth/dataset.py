@@ -620,12 +620,6 @@ def select_objects(cfg: SynthConfig, cache: Path) -> list[MeshAsset]:
     return assets[: cfg.objects]
 
 
-def relative_angle_deg(R_a, R_b) -> float:
-    """Geodesic angle of ``R_b R_a^T``, degrees (``(3, 3)`` rotations)."""
-    c = (np.trace(np.asarray(R_b) @ np.asarray(R_a).T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def _view_pairs(views: list[dict], cfg: SynthConfig, rng: np.random.Generator) -> list[tuple[int, int]]:
     """``cfg.pairs_per_object`` ordered ``(ref, query)`` view indices. Without an angle limit, each
     pair is drawn independently (so repeats are possible, as always); with one, distinct pairs are
@@ -633,8 +627,10 @@ def _view_pairs(views: list[dict], cfg: SynthConfig, rng: np.random.Generator) -
     if cfg.max_angle_deg is None:
         return [tuple(int(v) for v in rng.choice(len(views), 2, replace=False))
                 for _ in range(cfg.pairs_per_object)]  # fmt: skip
+    from dvmcli.eval.metrics import rotation_error_deg  # torch: only with an angle limit
+
     ok = [(i, j) for i in range(len(views)) for j in range(len(views))
-          if i != j and relative_angle_deg(views[i]["R"], views[j]["R"]) <= cfg.max_angle_deg]  # fmt: skip
+          if i != j and rotation_error_deg(views[j]["R"], views[i]["R"]) <= cfg.max_angle_deg]  # fmt: skip
     pick = rng.permutation(len(ok))[: cfg.pairs_per_object]
     return [ok[int(n)] for n in pick]
 
