@@ -2,10 +2,14 @@
 
     python scripts/make_composite_set.py ../shared/validation/temple OUT [--seed 0] [--min-px 20 --max-px 150]
 
-For each pair of a pairs file whose photos show the object on a dark background
-(temple: a plaster model on black cloth), the query's object is cut out (the
-pixels brighter than ``--threshold`` inside its box; with ``--masks``, the
-query's mask that `dvm synth` writes beside each view), scaled so that its longer
+For each pair of a pairs file with query boxes, the query's object is cut out
+(``--cut``): ``threshold``, the pixels brighter than ``--threshold`` inside its
+box (temple: a plaster model on black cloth); ``masks``, the set's own
+``masks/IMAGE.png`` (ethiopian-head); ``pair-masks``, the query's mask that `dvm
+synth` writes beside each view (``--masks`` is the same); ``grabcut``, OpenCV's
+GrabCut seeded by the box (bottle01: an object on a carpet); ``auto``, ``masks``
+where the set has a ``masks/`` folder, else ``threshold`` where its name says
+temple, else ``grabcut``. The cut-out is scaled so that its longer
 side is ``--min-px`` to ``--max-px``, and pasted onto a 640x480 crop of a photo
 that ships in an installed wheel (scikit-image's and matplotlib's sample
 photos, blurred, recoloured), among distractors: patches of the other photos,
@@ -47,6 +51,23 @@ def cut_out(image: np.ndarray, box, threshold: float) -> tuple[np.ndarray, np.nd
     mask = grey > threshold
     mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8)) > 0
     return crop, mask, (x0, y0)
+
+
+def grabcut(image: np.ndarray, box, iterations: int = 5) -> np.ndarray:
+    """``(H, W)`` bool: GrabCut's foreground seeded by ``box`` (outside it: background), the
+    largest connected part kept, holes closed."""
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    mask = np.zeros((h, w), np.uint8)
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.grabCut(cv2.cvtColor(image, cv2.COLOR_RGB2BGR), mask, (x0, y0, x1 - x0, y1 - y0), bgd, fgd,
+                iterations, cv2.GC_INIT_WITH_RECT)  # fmt: skip
+    fg = np.isin(mask, (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+    if n > 1:
+        fg = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
+    return cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8)) > 0
 
 
 def background(rng: np.random.Generator, photos: list[np.ndarray]) -> np.ndarray:
@@ -110,10 +131,12 @@ def main() -> None:
     ap.add_argument("--max-px", type=int, default=150)
     ap.add_argument("--threshold", type=float, default=0.19, help="object pixels: brighter than this (0-1)")
     ap.add_argument(
-        "--masks",
-        action="store_true",
-        help="object pixels: the query's mask (its pairs line's query_mask, as `dvm synth` writes)",
+        "--cut",
+        choices=("auto", "threshold", "masks", "pair-masks", "grabcut"),
+        default="auto",
+        help="how the object is cut out of the query (see above)",
     )
+    ap.add_argument("--masks", action="store_true", help="the same as --cut pair-masks")
     ap.add_argument("--distractors", type=int, nargs=2, default=(4, 12), metavar=("MIN", "MAX"))
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -124,8 +147,12 @@ def main() -> None:
         json.loads(x)["id"]: json.loads(x) for x in (args.source / "gt.jsonl").read_text().splitlines() if x
     }
     (args.out / "images").mkdir(parents=True, exist_ok=True)
+    cut = "pair-masks" if args.masks else args.cut
+    if cut == "auto":
+        has_masks = (args.source / "masks").is_dir()
+        cut = "masks" if has_masks else "threshold" if "temple" in args.source.name else "grabcut"
     masks = {}
-    if args.masks:
+    if cut == "pair-masks":
         for line in (args.source / "pairs.jsonl").read_text().splitlines():
             if line.strip():
                 d = json.loads(line)
@@ -133,16 +160,19 @@ def main() -> None:
                     masks[d["id"]] = args.source / d["query_mask"]
     pairs, gt_out = [], []
     for _, spec, _ in read_pairs(args.source / "pairs.jsonl"):
-        if isinstance(spec, Exception) or spec.bbox is None or (args.masks and spec.id not in masks):
+        if isinstance(spec, Exception) or spec.bbox is None or (cut == "pair-masks" and spec.id not in masks):
             continue
         q = load_image(spec.query)
         crop, mask, (bx, by) = cut_out(q, spec.bbox, args.threshold)
-        if args.masks:
-            x0, y0 = bx, by
-            full = cv2.imread(str(masks[spec.id]), cv2.IMREAD_GRAYSCALE)
+        if cut in ("masks", "pair-masks"):
+            own = args.source / "masks" / f"{Path(spec.query).stem}.png"
+            path = masks[spec.id] if cut == "pair-masks" else own
+            full = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if full is None:
-                raise SystemExit(f"cannot read the query mask {masks[spec.id]} of pair {spec.id}")
-            mask = full[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]] > 127
+                raise SystemExit(f"cannot read the query mask {path} of pair {spec.id}")
+            mask = full[by : by + crop.shape[0], bx : bx + crop.shape[1]] > 127
+        elif cut == "grabcut":
+            mask = grabcut(q, spec.bbox)[by : by + crop.shape[0], bx : bx + crop.shape[1]]
         ys, xs = np.nonzero(mask)
         if len(xs) < 50:
             continue
@@ -187,7 +217,7 @@ def main() -> None:
                        "occlusion": round(occlusion, 4), "object_px": round(side, 1)})  # fmt: skip
     (args.out / "pairs.jsonl").write_text("".join(json.dumps(p) + "\n" for p in pairs))
     (args.out / "gt.jsonl").write_text("".join(json.dumps(g) + "\n" for g in gt_out))
-    print(f"{len(pairs)} composite pairs -> {args.out}")
+    print(f"{len(pairs)} composite pairs ({cut} cut-outs) -> {args.out}")
 
 
 if __name__ == "__main__":

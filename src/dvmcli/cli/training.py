@@ -170,12 +170,16 @@ def train(config_file, data, val_data, out, model, overrides, init, grow, steps,
               help="Cache file of the head's inputs: read if it exists, else written.")  # fmt: skip
 @click.option("--working-size", type=click.IntRange(64, 1024), default=320, show_default=True,
               help="Scenes' longer side for the heads, px; run the detector at the same size.")  # fmt: skip
+@click.option("--segment-proposals", type=click.IntRange(0), default=0, show_default=True,
+              help="Segment boxes in the pools the rankers and the fusion learn on (run the detector "
+                   "with as many).")  # fmt: skip
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=click.IntRange(0), default=0, show_default=True,
               help="torch threads; 0: default.")  # fmt: skip
 def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, app_steps, app_pairs,
                    target_steps, target_pairs, rank_hidden, refine_steps, refine_pairs, verify_steps,
-                   verify_pairs, init, cache, working_size, seed, threads) -> None:  # fmt: skip
+                   verify_pairs, init, cache, working_size, segment_proposals, seed,
+                   threads) -> None:  # fmt: skip
     """Train the lite detector (proposal, appearance, target and refinement heads, verifier,
     rankers) on `dvm synth --scenes`."""
     import torch
@@ -199,7 +203,8 @@ def train_detector(scenes, output, steps, batch, lr, time_budget, rank_pairs, ap
                                           seed, init, cache, app_steps, app_pairs, target_steps,
                                           target_pairs, rank_hidden, refine_steps, refine_pairs,
                                           verify_steps=verify_steps, verify_pairs=verify_pairs,
-                                          working_size=working_size, progress=tick)  # fmt: skip
+                                          working_size=working_size,
+                                          segment_proposals=segment_proposals, progress=tick)  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
     _console().print(json.dumps(summary, indent=1))

@@ -56,6 +56,7 @@ from dvmcli.detect.maps import (
 )
 from dvmcli.detect.prompt import ParsedPrompt, colour_likelihood, parse_prompt
 from dvmcli.detect.refine import fuse, fusion_uses_similarity, logit, refine, refine_parts
+from dvmcli.detect.segments import segment_boxes
 from dvmcli.detect.verify import verify_parts, verify_similarity
 from dvmcli.errors import WeightsError
 from dvmcli.eval.metrics import box_iou
@@ -78,12 +79,22 @@ DEFAULT_WEIGHTS = "detector-lite"
 DEFAULT_WORKING_SIZE = 320  # px, for weights that do not say what they were trained at
 REF_SIZES = (64, 128, 192)  # reference crop sides, px: the object spans about 56, 111, 167 working px
 # The ranking's inputs, in order; each ranking uses a subset (the paper's ablation).
+# "segment": 1 for a box of dvmcli.detect.segments, 0 for the heads' (rankers can weigh the source).
 RANK_FEATURES = ("objectness", "colour", "similarity", "histogram", "chamfer", "mutual", "appearance", "fill",
-                 "coverage", "target", "target_iou")  # fmt: skip
+                 "coverage", "target", "target_iou", "segment")  # fmt: skip
 RANKINGS = {
     "prompt": ("objectness", "colour", "fill", "coverage"),  # what the prompt and the proposal head say
     # the reference alone
-    "reference": ("similarity", "histogram", "chamfer", "mutual", "appearance", "target", "target_iou"),
+    "reference": (
+        "similarity",
+        "histogram",
+        "chamfer",
+        "mutual",
+        "appearance",
+        "target",
+        "target_iou",
+        "segment",
+    ),  # fmt: skip
     "both": RANK_FEATURES,
 }
 
@@ -146,6 +157,13 @@ class LiteConfig:
     # crowded out where the scene holds many objects. On the temple composites the two heads' peaks
     # (24 and 6, 24 and 12) held a box at IoU >= 0.5 in 0.650 and 0.733 of the queries.
     target_proposals: int = 12
+    # Boxes of image segments (dvmcli.detect.segments: Felzenszwalb's segments and their touching
+    # pairs, at segment_scale) where a reference is given: class-agnostic boxes where the heads,
+    # learned on renders, miss real objects. All are ranked by the first stage (their "segment"
+    # rank feature 1), and the best this many, after non-maximum suppression at nms_iou, join the
+    # heads' proposals. 0: off.
+    segment_proposals: int = 0
+    segment_scale: float = 100.0  # Felzenszwalb's scale: higher, fewer and larger segments
     # A reference used whole (no reference box) is an object-centred photo; then the whole query is
     # used too unless a proposal's appearance cosine beats the whole query's by this much (None: never).
     whole_image_margin: float | None = 0.1
@@ -174,6 +192,11 @@ class LiteConfig:
             raise ValueError(f"max_working_size must be at least 64 or None, got {self.max_working_size}")
         if self.match_check < 0:
             raise ValueError(f"match_check must be >= 0, got {self.match_check}")
+        if self.segment_proposals < 0 or not self.segment_scale > 0:
+            raise ValueError(
+                f"segment_proposals must be >= 0 and segment_scale > 0, got {self.segment_proposals}, "
+                f"{self.segment_scale}"
+            )
         if not (np.isfinite(self.outline_prescreen) and self.outline_prescreen >= 0):
             raise ValueError(f"outline_prescreen must be a finite number >= 0, got {self.outline_prescreen}")
         if self.second_stage_first < 0:
@@ -314,13 +337,23 @@ def decode(out: torch.Tensor, k: int, min_peak: float) -> tuple[np.ndarray, np.n
     return boxes.numpy().astype(np.float64), scores.numpy().astype(np.float64)
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> list[int]:
-    """Indices kept by greedy non-maximum suppression, best first."""
-    order = np.argsort(-scores, kind="stable")
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float, limit: int | None = None) -> list[int]:
+    """Indices kept by greedy non-maximum suppression, best first; at most ``limit`` of them."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    area = (b[:, 2] - b[:, 0]).clip(0) * (b[:, 3] - b[:, 1]).clip(0)
     keep: list[int] = []
+    alive = np.ones(len(b), bool)
     for i in order:
-        if all(box_iou(boxes[i], boxes[j]) <= iou for j in keep):
-            keep.append(int(i))
+        if limit is not None and len(keep) >= limit:
+            break
+        if not alive[i]:
+            continue
+        keep.append(int(i))
+        iw = (np.minimum(b[i, 2], b[:, 2]) - np.maximum(b[i, 0], b[:, 0])).clip(0)
+        ih = (np.minimum(b[i, 3], b[:, 3]) - np.maximum(b[i, 1], b[:, 1])).clip(0)
+        inter = iw * ih
+        alive &= inter / np.maximum(area[i] + area - inter, 1e-12) <= iou
     return keep
 
 
@@ -680,8 +713,30 @@ class LiteDetector:
             rows = self.rank_features(work, inp, out, np.concatenate([boxes.reshape(-1, 4), whole]),
                                       np.concatenate([obj, top]), like, ref, tgt, app, index)  # fmt: skip
             feats, self.whole_image_features = rows[:-1], rows[-1]
+            extra = self._segments(work, inp, out, like, ref, tgt, app, index)
+            if extra is not None:
+                boxes = np.concatenate([boxes.reshape(-1, 4), extra[0]])
+                feats = np.concatenate([feats, extra[1]])
         scale = np.array([w / W, h / H, w / W, h / H])
         return boxes * scale, feats, parsed
+
+    def _segments(self, work, inp, out, like, ref, tgt, app, index, limit: int | None = None):
+        """The best ``limit`` (default ``LiteConfig.segment_proposals``) segment boxes of the working
+        image by the first stage's ranking, after non-maximum suppression: ``(K, 4)`` boxes in
+        working px and their rank features ``(K, len(RANK_FEATURES))``; None where they are off."""
+        k = self.config.segment_proposals if limit is None else limit
+        if not k:
+            return None
+        sb = segment_boxes(work, self.config.segment_scale)
+        # Their objectness is the proposal head's heat at their centre, as for the target head's boxes.
+        heat = torch.sigmoid(out[0])
+        cc = ((sb[:, 0] + sb[:, 2]) / 2 // STRIDE).clip(0, heat.shape[1] - 1).astype(int)
+        rr = ((sb[:, 1] + sb[:, 3]) / 2 // STRIDE).clip(0, heat.shape[0] - 1).astype(int)
+        feats = self.rank_features(work, inp, out, sb, heat[rr, cc].numpy().astype(np.float64), like, ref,
+                                   tgt, app, index)  # fmt: skip
+        feats[:, RANK_FEATURES.index("segment")] = 1.0
+        keep = nms(sb, self.rank(feats), self.config.nms_iou, limit=k)
+        return sb[keep], feats[keep]
 
     def target_map(self, work: np.ndarray, inp: torch.Tensor, out: torch.Tensor, ref: _Reference,
                    app: torch.Tensor, index: np.ndarray | None = None) -> torch.Tensor | None:  # fmt: skip

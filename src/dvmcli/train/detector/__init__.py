@@ -57,7 +57,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                         app_steps: int = 1500, app_pairs: int = 4000, target_steps: int = 3000,
                         target_pairs_n: int = 8000, rank_hidden: int = 16, refine_steps: int = 0,
                         refine_pairs: int = 8000, verify_steps: int = 0, verify_pairs: int = 30000,
-                        working_size: int = 320, progress=None) -> dict:  # fmt: skip
+                        working_size: int = 320, segment_proposals: int = 0,
+                        progress=None) -> dict:  # fmt: skip
     """The lite detector's four parts on `dvm synth --scenes` folders, into one safetensors file.
 
     1. The proposal head: ``steps`` steps (0: the head of ``init``).
@@ -76,6 +77,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
 
     ``working_size``: the scenes' longer side for the heads, px (non-square scenes padded to
     square); the detectors built here to collect ranking and fusion data run at it too.
+    ``segment_proposals``: the rankers and the fusion learn on pools with this many segment boxes
+    (``LiteConfig.segment_proposals``; chosen by ``init``'s rankers for the rankers' data).
     ``cache``: a .pt file of the head's cached inputs to read (if it exists) or write; one made at
     another working size is refused.
     ``progress(stage, done, total)`` with stage in "cache", "head", "appearance pairs",
@@ -97,11 +100,11 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
         raise ValueError("steps=0 or app_steps=0 keeps a part of an existing detector: give init")
     t0 = time.perf_counter()
     # Every part learns at exactly the working size (the cached views are at it), whatever the scene's size.
-    cfg = LiteConfig(working_size=working_size, max_working_size=None)
-    head, app, tgt, refiner, verifier = ProposalHead(), None, None, None, None
+    cfg = LiteConfig(working_size=working_size, max_working_size=None, segment_proposals=segment_proposals)
+    head, app, tgt, refiner, verifier, init_rankers = ProposalHead(), None, None, None, None, None
     if init is not None:
         init_state = load_state_dict(resolve_weights(init).path)
-        head_state, app, tgt, _ = detector_parts(init_state)
+        head_state, app, tgt, init_rankers = detector_parts(init_state)
         refiner, _ = refine_parts(init_state)
         verifier = verify_parts(init_state)
         head.load_state_dict(head_state)
@@ -157,7 +160,8 @@ def train_lite_detector(folders: list[Path], out: Path, steps: int = 5000, batch
                                              seed, progress=tick("target"), init=tgt,
                                              time_budget_s=time_budget_s)  # fmt: skip
         del data
-    det = LiteDetector(cfg, head=head, appearance=app, target=tgt)
+    # init's rankers only choose the segment boxes that join the pools (none without segments).
+    det = LiteDetector(cfg, head=head, appearance=app, target=tgt, ranker=init_rankers)
     Xs, ys, gs, ious = [], [], [], []
     per = max(1, rank_pairs // len(folders))
     for k, f in enumerate(folders):
