@@ -13,19 +13,8 @@ from PIL import Image
 
 from dvmcli.cli import cli
 from dvmcli.detect import Detection, get_detector
-from dvmcli.detect.lite import (
-    RANK_FEATURES,
-    RANKINGS,
-    AppearanceHead,
-    LiteConfig,
-    LiteDetector,
-    ProposalHead,
-    TargetHead,
-    decode,
-    nms,
-    trained_working_size,
-    working_shape,
-)
+from dvmcli.detect.heads import AppearanceHead, ProposalHead, TargetHead, decode
+from dvmcli.detect.lite import LiteConfig, LiteDetector
 from dvmcli.detect.maps import (
     HIST_BINS,
     IN_CHANNELS,
@@ -42,6 +31,8 @@ from dvmcli.detect.maps import (
     to_tensor,
 )
 from dvmcli.detect.prompt import colour_likelihood, colour_table, parse_prompt
+from dvmcli.detect.proposals import nms, trained_working_size, working_shape
+from dvmcli.detect.ranking import RANK_FEATURES, RANKINGS, rank_features
 from dvmcli.eval.metrics import box_iou
 from dvmcli.synth.dataset import SynthConfig, synthesise
 from dvmcli.train.detector import (
@@ -392,7 +383,7 @@ def test_reference_cell_matching_features_follow_their_definition(scenes, lite):
         out = lite.head(inp)[0]
     boxes = np.array([[0, 0, 128, 96], [10.5, 4, 60, 50], [70, 30, 127.5, 95], [40, 40, 41, 41],
                       [0, 60, 30, 96]])  # fmt: skip
-    feats = lite.rank_features(work, inp, out, boxes, np.full(len(boxes), 0.5), None, ref)
+    feats = rank_features(work, inp, out, boxes, np.full(len(boxes), 0.5), None, ref)
     desc = inp[0, :64]
     for b, f in zip(boxes, feats, strict=True):
         x0, y0 = int(np.floor(b[0])), int(np.floor(b[1]))
@@ -415,7 +406,7 @@ def test_box_sum_ranking_features_follow_their_definition(scenes, lite):
     import cv2
     import torch.nn.functional as F
 
-    from dvmcli.detect.lite import pool_embedding
+    from dvmcli.detect.heads import pool_embedding
     from dvmcli.detect.prompt import colour_likelihood
 
     p = _pairs(scenes)[0]
@@ -428,7 +419,7 @@ def test_box_sum_ranking_features_follow_their_definition(scenes, lite):
         app = lite.appearance(inp)[0]
     boxes = np.array([[0, 0, 128, 96], [10.5, 4, 60, 50], [70, 30, 127.5, 95], [40, 40, 41, 41],
                       [-5, 60, 30, 100]])  # fmt: skip
-    feats = lite.rank_features(work, inp, out, boxes, np.full(len(boxes), 0.5), like, ref, app=app)
+    feats = rank_features(work, inp, out, boxes, np.full(len(boxes), 0.5), like, ref, app=app)
     fg = torch.sigmoid(out[5])
     fg_px = cv2.resize(fg.numpy(), (128, 96), interpolation=cv2.INTER_LINEAR).astype(np.float64)
     desc = inp[0, :64]

@@ -7,7 +7,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from dvmcli.detect.lite import AppearanceHead, LiteConfig, LiteDetector, ProposalHead, TargetHead
+from dvmcli.detect.heads import AppearanceHead, ProposalHead, TargetHead
+from dvmcli.detect.lite import LiteConfig, LiteDetector
 from dvmcli.detect.refine import (
     REFINE_CONTEXT,
     REFINE_IN_CHANNELS,

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dvmcli.detect.lite import RANK_FEATURES, LiteDetector, nms
+from dvmcli.detect.lite import LiteDetector
+from dvmcli.detect.proposals import nms
+from dvmcli.detect.ranking import RANK_FEATURES
 from dvmcli.detect.segments import segment_boxes
 from dvmcli.eval.metrics import box_iou
 

@@ -7,7 +7,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from dvmcli.detect.lite import AppearanceHead, LiteDetector, ProposalHead, TargetHead
+from dvmcli.detect.heads import AppearanceHead, ProposalHead, TargetHead
+from dvmcli.detect.lite import LiteDetector
 from dvmcli.detect.refine import VERIFY_SCALE, RefineHead, fuse, fuse_inputs, fusion_uses_similarity
 from dvmcli.detect.verify import (
     VERIFY_CONTEXT,

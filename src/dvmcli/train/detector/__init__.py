@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvmcli.detect.lite import LiteConfig, LiteDetector, ProposalHead, detector_parts
+from dvmcli.detect.heads import ProposalHead, detector_parts
+from dvmcli.detect.lite import LiteConfig, LiteDetector
 from dvmcli.train.detector.appearance import appearance_pairs, train_appearance
 from dvmcli.train.detector.common import _scenes, fit_logistic
 from dvmcli.train.detector.fusion import collect_fusion_data, fit_fusion

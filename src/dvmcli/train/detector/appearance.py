@@ -32,7 +32,7 @@ def appearance_pairs(folder: Path, inputs: torch.Tensor, cache_offset: int, size
     target's place among those objects.
     """
     from dvmcli.crop import crop_square
-    from dvmcli.detect.lite import REF_SIZES
+    from dvmcli.detect.reference import REF_SIZES
     from dvmcli.features import get_extractor
 
     ext = get_extractor("xfeat")
@@ -107,7 +107,7 @@ def train_appearance(items: list[dict], steps: int, batch: int = 32, lr: float =
     Returns the head and a log whose ``val`` holds the held-out top-1 of the target
     among the objects of its own scene.
     """
-    from dvmcli.detect.lite import AppearanceHead
+    from dvmcli.detect.heads import AppearanceHead
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)

@@ -13,9 +13,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from dvmcli.detect.lite import (
-    ProposalHead,
-)
+from dvmcli.detect.heads import ProposalHead
 from dvmcli.detect.maps import STRIDE, head_inputs
 from dvmcli.train.detector.common import _fit_head, _letterbox, _one_cycle, _rgb, _scenes
 

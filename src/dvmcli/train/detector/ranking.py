@@ -7,11 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvmcli.detect.lite import (
-    RANK_FEATURES,
-    RANKINGS,
-    LiteDetector,
-)
+from dvmcli.detect.lite import LiteDetector
+from dvmcli.detect.ranking import RANK_FEATURES, RANKINGS
 from dvmcli.eval.metrics import box_iou
 from dvmcli.train.detector.common import _rgb, _scene_pairs, fit_logistic
 

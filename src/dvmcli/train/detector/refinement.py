@@ -7,9 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvmcli.detect.lite import (
-    LiteDetector,
-)
+from dvmcli.detect.lite import LiteDetector
 from dvmcli.eval.metrics import box_iou
 from dvmcli.train.detector.common import _fit_head, _held_out, _jitter, _one_cycle, _rgb, _scene_pairs
 

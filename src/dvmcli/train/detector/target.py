@@ -8,10 +8,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from dvmcli.detect.lite import (
-    LiteDetector,
-    TargetHead,
-)
+from dvmcli.detect.heads import TargetHead
+from dvmcli.detect.lite import LiteDetector
 from dvmcli.detect.maps import STRIDE, best_descriptor_map, colour_backprojection, target_inputs
 from dvmcli.train.detector.common import _fit_head, _letterbox, _one_cycle, _rgb, _scene_pairs
 from dvmcli.train.detector.proposals import centernet_targets, head_loss
