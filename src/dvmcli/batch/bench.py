@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dvmcli.batch import Item, ResultsWriter, run_local
+from dvmcli.batch.items import Item
+from dvmcli.batch.local import run_local
+from dvmcli.batch.writer import ResultsWriter
 
 __all__ = ["bench_engines"]
 

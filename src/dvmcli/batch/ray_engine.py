@@ -20,7 +20,9 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict
 
-from dvmcli.batch import DuplicateId, Item, ResultsWriter, estimate_item, plan_groups
+from dvmcli.batch.items import Item
+from dvmcli.batch.planning import plan_groups
+from dvmcli.batch.writer import DuplicateId, ResultsWriter, estimate_item
 from dvmcli.config import EstimatorConfig
 from dvmcli.errors import InputError
 
