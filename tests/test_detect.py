@@ -600,8 +600,8 @@ def test_reference_without_box_is_found_from_the_prompt(scenes):
     assert any("found the object in the reference" in w for w in res.warnings)
     # a second pair of that reference finds it again from the cache: the same box and warning
     calls = []
-    lite = est._detector("lite")
-    est._detectors["lite"] = lambda img, **kw: calls.append(kw) or lite(img, **kw)
+    lite = est.detector("lite")
+    est.detectors.built["lite"] = lambda img, **kw: calls.append(kw) or lite(img, **kw)
     again = est(scenes / p["query"], scenes / p["query"], prompt=p["prompt"], K=p["K"], K_ref=p["K"])
     assert again.ref_bbox == res.ref_bbox and again.warnings == res.warnings
     assert [c.get("reference") is None for c in calls] == [False]  # only the query was detected

@@ -402,10 +402,10 @@ def test_a_detected_box_scales_the_confidence_by_its_calibrated_score():
             (40.0, 40.0, 160.0, 160.0), score, None, "detector", calibrated=calibrated
         )
 
-    e._detectors["lite"] = detector(0.3, True)
+    e.detectors.built["lite"] = detector(0.3, True)
     res = e(img, img.copy(), ref_bbox=(40, 40, 160, 160))
     assert res.confidence == pytest.approx(0.3 * sure.confidence)
-    e._detectors["lite"] = detector(0.3, False)  # a score that is no probability leaves it alone
+    e.detectors.built["lite"] = detector(0.3, False)  # a score that is no probability leaves it alone
     assert e(img, img.copy(), ref_bbox=(40, 40, 160, 160)).confidence == pytest.approx(sure.confidence)
 
 
@@ -415,6 +415,7 @@ def test_a_shared_reference_file_is_read_and_cut_once(tmp_path, monkeypatch):
     from PIL import Image
 
     import dvmcli.api as api
+    import dvmcli.inputs as inputs
     from dvmcli.api import Estimator
 
     duck = EXAMPLES / "duck"
@@ -424,8 +425,8 @@ def test_a_shared_reference_file_is_read_and_cut_once(tmp_path, monkeypatch):
     kw = {"K": duck / "K.json", "bbox": g["bbox"], "ref_bbox": g["ref_bbox"]}
     fresh = Estimator.from_pretrained(rotation="matching", features="xfeat")(ref, duck / "query.png", **kw)
     reads, cuts = [], []
-    load, crop = api.load_image, Estimator.crop
-    monkeypatch.setattr(api, "load_image", lambda p: reads.append(str(p)) or load(p))
+    load, crop = inputs.load_image, Estimator.crop
+    monkeypatch.setattr(inputs, "load_image", lambda p: reads.append(str(p)) or load(p))
     monkeypatch.setattr(
         Estimator, "crop", lambda self, im, box, scale=None: cuts.append(1) or crop(self, im, box, scale)
     )

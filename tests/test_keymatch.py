@@ -257,7 +257,7 @@ def test_match_check_reaches_the_detector_from_the_cli(tmp_path):
     from tests.conftest import EXAMPLES
 
     est = Estimator.from_pretrained(detector_match_check=0)
-    assert est._detectors["lite"].config.match_check == 0
+    assert est.detectors.built["lite"].config.match_check == 0
     duck = EXAMPLES / "duck"
     for extra in ([], ["--match-check", "0"]):
         out = tmp_path / f"r{len(extra)}.json"

@@ -137,7 +137,7 @@ def bench(
 
         est = _estimator(weights, detector, rotation, device, no_timings, features)
         name = detector or est.config.default_detector
-        det = est._detector(name)
+        det = est.detector(name)
         big = cv2.resize(query, (640, 480), interpolation=cv2.INTER_LINEAR)
 
         def step():
