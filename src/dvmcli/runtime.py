@@ -4,7 +4,7 @@ A forward pass allocates and frees many buffers of 1-30 MB (feature maps, the ro
 points that ALIKED's descriptors and LightGlue's layers read). glibc serves such blocks
 with fresh ``mmap`` pages or hands freed heap memory back to the system, so the next
 pass faults every page in again: on ALIKED's descriptor reads that took 3-4x the
-arithmetic (docs/results.md, "The allocator"). :func:`tune_allocator` keeps freed blocks
+arithmetic (docs/experiments/cascade.md, "The allocator"). :func:`tune_allocator` keeps freed blocks
 for reuse instead. The CLI and its worker processes call it at start; a library user
 may call it once too (it changes this process's allocator, so the library never does
 it on its own).

@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 # Crop side, context and keypoints per crop, chosen on the temple composites and the tabletop
-# scenes (docs/results.md, "Keypoint matches to the reference"): 192 px found fewer targets; 320 px,
+# scenes (docs/experiments/detector.md, "Keypoint matches to the reference"): 192 px found fewer targets; 320 px,
 # a context of 1.0 and 512 keypoints no more than these.
 MATCH_SIZE = 256  # px
 MATCH_CONTEXT = 1.25  # crop side / the box's longer side: a rim of background, as the reference has
@@ -67,7 +67,7 @@ MATCH_SIMILARITY = 0.8  # cosine floor of a mutual nearest neighbour (0.7 and 0.
 # RANSAC's inlier distance for the affine map between the reference's crop and a candidate's, px of
 # the MATCH_SIZE crops (about 4% of the object's side there). Counting the matches an affine map
 # explains instead of all mutual matches put the top box on the object in more of the temple
-# composites (docs/results.md, "Matches that keep their layout"); a similarity (4 degrees of
+# composites (docs/experiments/detector.md, "Matches that keep their layout"); a similarity (4 degrees of
 # freedom), a homography and a fundamental matrix were no better.
 MATCH_INLIER_PX = 8.0
 # A candidate overlapping an earlier one more than this shares its count instead of a crop of its own
@@ -92,14 +92,14 @@ class MatchFusion:
     more than the rest of the scene. On our synth scenes a third of the distractors wear a
     target's very texture, so many candidates match it alike and the median absorbs them; a plain
     weight on the count (or its log) there cost the studio scenes 0.03-0.08 of their hit rate for
-    at most two more composites in 60 (docs/results.md, "Keypoint matches to the reference").
+    at most two more composites in 60 (docs/experiments/detector.md, "Keypoint matches to the reference").
     """
 
     weight: float = 1.5  # logit per 10 matches beyond the threshold
     # Matches up to this times the candidates' median count raise nothing. Counting all mutual
     # matches it was 2 (a look-alike's random matches lifted the median); the affine inliers of
     # look-alikes are few, and 1 found the most targets on the temple composites without costing
-    # the synth scenes (docs/results.md, "Matches that keep their layout").
+    # the synth scenes (docs/experiments/detector.md, "Matches that keep their layout").
     median_factor: float = 1.0
     # Logit per unit of a candidate's shape cosine to the reference (:func:`shape_descriptor`) beyond
     # the candidates' median cosine: the median, not zero, keeps the scores calibrated (the cosines
@@ -234,7 +234,7 @@ def shape_descriptors(image: np.ndarray, boxes: np.ndarray, size: int = SHAPE_SI
     # Grey first, then the crops: a third of the values to resample. Against converting each colour
     # crop, 9% of the crops' pixels move by one or two grey levels (rounding); through dvm eval the
     # composites' and tabletop scenes' hit rates stayed, the studio scenes' 0.832 -> 0.835
-    # (docs/results.md, "The same detector in less time").
+    # (docs/experiments/detector.md, "The same detector in less time").
     image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     grey = [crop_square(image, b, size, context)[0].astype(np.float32) for b in boxes]
     gx = np.stack([cv2.Sobel(g, cv2.CV_32F, 1, 0) for g in grey])

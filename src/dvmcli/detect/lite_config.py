@@ -58,7 +58,7 @@ class LiteConfig:
     # and took 355 instead of 399 ms a query on average (one thread); the temple composites, where
     # few boxes are sure (4-6 of 60 stopped), and the tabletop scenes kept their hit rate (at 3
     # first, two composite sets lost one each; at 0.7 and 0.6 more stopped and the composites'
-    # recall fell): docs/results.md, "Refining in two steps".
+    # recall fell): docs/experiments/detector.md, "Refining in two steps".
     second_stage_first: int = 7
     second_stage_sure: float = 0.8
     # The last look (dvmcli.detect.keymatch): the best this many candidates after the second stage are

@@ -3,7 +3,7 @@ step of its merge hierarchy.
 
 The lite detector's proposal and target heads learned where objects are from renders; on real
 photos they miss objects that any segmentation finds (its pool held the object in 0.73 of the
-temple composites, with these segments 0.88: docs/results.md, "Class-agnostic proposal sources").
+temple composites, with these segments 0.88: docs/experiments/detector.md, "Class-agnostic proposal sources").
 A segment is a region of similar colour; an object is often one segment or two neighbours, so
 every segment's box and every adjacent pair's box is proposed.
 
@@ -24,7 +24,7 @@ def segment_boxes(image: np.ndarray, scale: float = 100.0, max_side: int = 320, 
     each pair of touching segments', deduplicated, in the order segment index then pair.
 
     ``scale``: Felzenszwalb's, higher gives fewer and larger segments (100 and 300 compared in
-    docs/results.md); ``max_side``: the image is segmented at most this long on its longer side, px
+    docs/experiments/detector.md); ``max_side``: the image is segmented at most this long on its longer side, px
     (the cost grows with the pixels; objects under about 8 px there are lost); ``min_side``: boxes
     thinner than this, px of ``image``, are dropped.
     """

@@ -49,7 +49,7 @@ class FusionConfig:
     # validation pairs (128 and 384 px) every threshold from 0.1 to 0.6 was better than
     # the identity at 0-30 and 30-60 deg, 0.1 and 0.25 had the lowest mean (95.5 deg,
     # identity 98.0), and the larger answers fewer pairs at equal error
-    # (scripts/choose_matcher_threshold.py).
+    # (scripts/probes/choose_matcher_threshold.py).
     matcher_confidence: float = 0.25
     # Below it: "identity" (confidence 0), "network" (the voxel network alone) or "matches"
     # (the network with the matcher's 3-D-consistent matches lifted into WCV; the identity

@@ -47,7 +47,7 @@ DEFAULT_MAX_KEYPOINTS = 1024  # extracted per crop; the cascade's gate reads how
 # Of those, each extractor's matcher sees only its best-scored this many per crop (extractors
 # not listed: all). LighterGlue's cost grows ~quadratically with its points (median on the temple
 # pairs at 512 px, one thread: 1,024 points 234 ms, 768 152, 512 86), and XFeat's 768 best matched
-# as well as all 1,024 on the validation sets (`scripts/keypoint_budget_probe.py`; docs/results.md).
+# as well as all 1,024 on the validation sets (`scripts/probes/keypoint_budget_probe.py`; docs/experiments/cascade.md).
 # ALIKED keeps all of its 1,024: with its 512 best its second-stage answers lost 1.1 deg on temple.
 _MATCH_KEYPOINTS = {"xfeat": 768}
 
@@ -107,7 +107,7 @@ _PRECHECK = {
 
 # P(error < 15 deg) = sigmoid(a * log(1 + inliers) + b * inlier_share + c): a logistic
 # regression on the synth validation split (1,000 pairs of train-split objects at 128
-# and 256 px, 22 of them matched within 15 deg; `scripts/calibrate_matching.py`).
+# and 256 px, 22 of them matched within 15 deg; `scripts/probes/calibrate_matching.py`).
 # At 0.5 it kept 5 pairs, 4 of them within 15 deg.
 CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
 
@@ -149,8 +149,8 @@ class CascadeGate:
     A later stage costs several times the first (ALIKED + LightGlue: about 2 s a
     pair on one thread, XFeat + LighterGlue 0.3 s), so it runs only where the
     first stage's evidence says it can change the answer. Chosen with
-    ``scripts/cascade_probe.py`` and ``scripts/choose_cascade_gate.py`` (the
-    numbers are in docs/results.md).
+    ``scripts/probes/cascade_probe.py`` and ``scripts/probes/choose_cascade_gate.py`` (the
+    numbers are in docs/experiments/cascade.md).
     """
 
     # The first extractor filled at least this share of its keypoint budget on both crops.

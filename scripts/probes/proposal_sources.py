@@ -1,6 +1,6 @@
 """Class-agnostic proposal sources side by side: recall@K of the object's box and ms a query.
 
-    python scripts/proposal_sources.py PAIRS [PAIRS ...] [--limit 60] [-o rows.jsonl]
+    python scripts/probes/proposal_sources.py PAIRS [PAIRS ...] [--limit 60] [-o rows.jsonl]
 
 For each detector pair (a query with its true box, a reference with its box), every source
 proposes boxes in the query and they are ranked two ways: the source's own order, and an HSV

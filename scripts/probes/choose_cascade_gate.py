@@ -1,8 +1,8 @@
 """Replay rules that decide from the cascade's first stage whether its second runs.
 
-    python scripts/choose_cascade_gate.py probe_fox.jsonl probe_temple.jsonl ... [--json out.json]
+    python scripts/probes/choose_cascade_gate.py probe_fox.jsonl probe_temple.jsonl ... [--json out.json]
 
-Reads the rows of ``scripts/cascade_probe.py`` (every stage run on every pair
+Reads the rows of ``scripts/probes/cascade_probe.py`` (every stage run on every pair
 the cascade does not stop at) and, for each rule, replays the fused default:
 the cascade's pick among the stages that ran (``cascade_pick``), the matcher's
 answer where that pick is at least ``FusionConfig.matcher_confidence``

@@ -1,6 +1,6 @@
 """Choose the fused default's matcher threshold on synth validation pairs.
 
-    python scripts/choose_matcher_threshold.py VAL_DIR [VAL_DIR ...] [--features A,B] [-o out.json]
+    python scripts/probes/choose_matcher_threshold.py VAL_DIR [VAL_DIR ...] [--features A,B] [-o out.json]
 
 Each VAL_DIR is a `dvm synth` folder of train-split objects (never the test
 split). Every extractor of the cascade runs on every pair (ground-truth

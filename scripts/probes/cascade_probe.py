@@ -1,13 +1,13 @@
 """Run every stage of the matching cascade on every pair, and record what each saw.
 
-    python scripts/cascade_probe.py PAIRS GT -o probe.jsonl [--limit N] [--features xfeat,aliked-n16]
+    python scripts/probes/cascade_probe.py PAIRS GT -o probe.jsonl [--limit N] [--features xfeat,aliked-n16]
 
 The default estimator (detector, crops) makes the crops; its rotation stage is
 replaced by one that runs each extractor of the cascade on every pair up to the
 first one the cascade stops at (``CASCADE_STOP``), and records per stage the keypoints,
 tentative matches, inliers of each two-view model, the calibrated confidence,
 the rotation error against ``GT`` and the time of each step. From these rows
-``scripts/choose_cascade_gate.py`` replays any rule that decides from the first
+``scripts/probes/choose_cascade_gate.py`` replays any rule that decides from the first
 stage whether the second runs, without running the networks again.
 """
 

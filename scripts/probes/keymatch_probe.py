@@ -3,7 +3,7 @@
     dvm eval --pairs SET/pairs.jsonl --gt SET/gt.jsonl --no-boxes --features xfeat -o r.json \\
         --save-results cands.jsonl        # run with LiteConfig.match_check = 0, so the candidates are the
                                           # ones the check would see, in the order before it
-    python scripts/keymatch_probe.py cands.jsonl SET/gt.jsonl [--limit N] [--save counts.json]
+    python scripts/probes/keymatch_probe.py cands.jsonl SET/gt.jsonl [--limit N] [--save counts.json]
 
 For every pair, each of ``bbox.proposals`` (the ten candidates) and the reference box are cut out
 as :mod:`dvmcli.detect.keymatch` does, their XFeat matches counted (those one affine map

@@ -1,8 +1,8 @@
 """Record every candidate the lite detector weighs per query, then replay its last two stages under
 other rules, without running the networks again.
 
-    python scripts/detector_pools.py record SET/pairs.jsonl SET/gt.jsonl pool.jsonl [--limit N]
-    python scripts/detector_pools.py replay pool.jsonl [pool2.jsonl ...]
+    python scripts/probes/detector_pools.py record SET/pairs.jsonl SET/gt.jsonl pool.jsonl [--limit N]
+    python scripts/probes/detector_pools.py replay pool.jsonl [pool2.jsonl ...]
 
 ``record`` runs the first stage on each query (its reference box given, the query box not), then
 refines *every* proposal (the second stage's head, its on-target probability and the verifier's

@@ -1,8 +1,8 @@
 """How much of LightGlue's work on the cascade's second stage can go: its point pruning
 (``width_confidence``) and early stop (``depth_confidence``), measured, then replayed.
 
-    python scripts/lightglue_pruning_probe.py probe PAIRS GT -o rows.jsonl [--limit N] [--threads 1]
-    python scripts/lightglue_pruning_probe.py replay rows_a.jsonl ...
+    python scripts/probes/lightglue_pruning_probe.py probe PAIRS GT -o rows.jsonl [--limit N] [--threads 1]
+    python scripts/probes/lightglue_pruning_probe.py replay rows_a.jsonl ...
 
 ``probe`` makes each pair's crops as the default does (its boxes, else the whole
 images) and runs the default's first stage (XFeat + LighterGlue). Where the gate lets

@@ -1,6 +1,6 @@
 """Fit the `matching` backend's confidence on synth validation pairs (logistic regression).
 
-    python scripts/calibrate_matching.py VAL_DIR [VAL_DIR ...] [--features xfeat] [-o fit.json]
+    python scripts/probes/calibrate_matching.py VAL_DIR [VAL_DIR ...] [--features xfeat] [-o fit.json]
 
 Each VAL_DIR is a `dvm synth` folder of train-split objects (never the test
 split). For every pair it runs the backend on ground-truth boxes, records the

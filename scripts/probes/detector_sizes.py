@@ -1,6 +1,6 @@
 """The lite detector alone at several working sizes: hit rate, recall@10 and milliseconds.
 
-    python scripts/detector_sizes.py PAIRS GT --sizes 448,576,640 [--limit N] [--threads 1]
+    python scripts/probes/detector_sizes.py PAIRS GT --sizes 448,576,640 [--limit N] [--threads 1]
 
 Every query runs at exactly each size (``LiteConfig(working_size=S, max_working_size=None)``),
 whatever its own size; the reference box is the pair's. A hit is the top box at IoU >= 0.5
