@@ -4,9 +4,11 @@
 
 Each pair shows one test-split object (never used for training) from two
 orbit views 20-40 degrees apart, on a procedural background, at 320x240.
-The mug carries a printed photo (matplotlib's sample portrait of Grace
-Hopper, on the data engine's box UVs): the textured case, where feature
-matching can work; the other three keep their own plain or nearly plain looks.
+The mug, the duck and the soccerball carry printed photos (matplotlib's
+sample portrait of Grace Hopper, scikit-image's gravel and its scanned page,
+on the data engine's box UVs): the textured case, where feature matching can
+work; the domino keeps its own plain look, the textureless case, where the
+default answers the identity at confidence 0 and says so.
 Writes per pair: ref.png, query.png, K.json (shared by both views), gt.json
 (R_delta = R_q R_r^T, the query box and translation), and the pairs/gt files
 in the CONTRACT format.
@@ -36,7 +38,7 @@ from dvmcli.synth.render import Light, Renderer
 HERE = Path(__file__).resolve().parent
 W, H = 320, 240
 # name, azimuth change (deg), printed photo (None: the mesh's own look)
-OBJECTS = [("duck", 25.0, None), ("domino", 35.0, None), ("soccerball", 30.0, None),
+OBJECTS = [("duck", 25.0, "gravel.png"), ("domino", 35.0, None), ("soccerball", 30.0, "page.png"),
            ("mug", 30.0, "grace_hopper.jpg")]  # fmt: skip
 
 

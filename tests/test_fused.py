@@ -466,9 +466,9 @@ def test_every_result_says_which_stage_answered_and_why(tmp_path):
     assert ev["gate"] == [{"after": "xfeat", "next": "aliked-n16", "runs": False,
                            "why": f"confident: {first['confidence']:.2f} >= 0.4"}]  # fmt: skip
     # a plain object: the identity, with the matcher's evidence and the fallback's reason
-    duck = EXAMPLES / "duck"
-    out = CliRunner().invoke(cli, ["estimate", str(duck / "ref.png"), str(duck / "query.png"),
-                                   "--K", str(duck / "K.json"), "--bbox", "116,49,247,171"])  # fmt: skip
+    domino = EXAMPLES / "domino"
+    out = CliRunner().invoke(cli, ["estimate", str(domino / "ref.png"), str(domino / "query.png"),
+                                   "--K", str(domino / "K.json"), "--bbox", "106,56,204,192"])  # fmt: skip
     rot = json.loads(out.stdout)["rotation"]
     assert rot["stage"] == "identity" and rot["evidence"]["fused"]["why_fallback"]
     assert rot["evidence"]["stages"][0]["confidence"] < rot["evidence"]["fused"]["threshold"]
