@@ -1,8 +1,9 @@
 """Which frozen features find and rank the object best: the lite detector's proposals re-ranked by
 each extractor's dense map, and the object located by that map alone.
 
-    python scripts/probes/compare_detector_features.py PAIRS GT [--features xfeat,aliked-n16,disk,dinov2s-focus]
-        [--limit N] [--size 640] [--threads 2] [-o report.json]
+    python scripts/probes/compare_detector_features.py PAIRS GT
+        [--features xfeat,aliked-n16,disk,dinov2s-focus] [--limit N] [--size 640] [--threads 2]
+        [-o report.json]
 
 For every pair the bundled lite detector runs once (its answer and its ``bbox.proposals``, best
 first). Then, for each feature map (query resized so its longer side is ``--size``; the reference's

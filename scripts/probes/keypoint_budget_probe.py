@@ -1,7 +1,8 @@
 """How many keypoints each cascade stage matches, and at which crop side: measured, then replayed.
 
     python scripts/probes/keypoint_budget_probe.py probe PAIRS GT -o rows.jsonl [--limit N] [--threads 1]
-    python scripts/probes/keypoint_budget_probe.py replay rows_a.jsonl ... [--stop 0.5 0.4 0.3] [--second 512_1024]
+    python scripts/probes/keypoint_budget_probe.py replay rows_a.jsonl ... [--stop 0.5 0.4 0.3]
+        [--second 512_1024]
 
 ``probe`` makes each pair's crops as the default does (its boxes, else the whole
 images), extracts 1,024 keypoints per crop at the crop's side and at 384 px, and

@@ -58,8 +58,8 @@ __all__ = [
 ]
 
 # Crop side, context and keypoints per crop, chosen on the temple composites and the tabletop
-# scenes (docs/experiments/detector.md, "Keypoint matches to the reference"): 192 px found fewer targets; 320 px,
-# a context of 1.0 and 512 keypoints no more than these.
+# scenes (docs/experiments/detector.md, "Keypoint matches to the reference"): 192 px found fewer
+# targets; 320 px, a context of 1.0 and 512 keypoints no more than these.
 MATCH_SIZE = 256  # px
 MATCH_CONTEXT = 1.25  # crop side / the box's longer side: a rim of background, as the reference has
 MATCH_KEYPOINTS = 256

@@ -24,9 +24,9 @@ def segment_boxes(image: np.ndarray, scale: float = 100.0, max_side: int = 320, 
     each pair of touching segments', deduplicated, in the order segment index then pair.
 
     ``scale``: Felzenszwalb's, higher gives fewer and larger segments (100 and 300 compared in
-    docs/experiments/detector.md); ``max_side``: the image is segmented at most this long on its longer side, px
-    (the cost grows with the pixels; objects under about 8 px there are lost); ``min_side``: boxes
-    thinner than this, px of ``image``, are dropped.
+    docs/experiments/detector.md); ``max_side``: the image is segmented at most this long on its
+    longer side, px (the cost grows with the pixels; objects under about 8 px there are lost);
+    ``min_side``: boxes thinner than this, px of ``image``, are dropped.
     """
     from skimage.segmentation import felzenszwalb
 

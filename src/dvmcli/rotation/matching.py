@@ -47,7 +47,8 @@ DEFAULT_MAX_KEYPOINTS = 1024  # extracted per crop; the cascade's gate reads how
 # Of those, each extractor's matcher sees only its best-scored this many per crop (extractors
 # not listed: all). LighterGlue's cost grows ~quadratically with its points (median on the temple
 # pairs at 512 px, one thread: 1,024 points 234 ms, 768 152, 512 86), and XFeat's 768 best matched
-# as well as all 1,024 on the validation sets (`scripts/probes/keypoint_budget_probe.py`; docs/experiments/cascade.md).
+# as well as all 1,024 on the validation sets (`scripts/probes/keypoint_budget_probe.py`;
+# docs/experiments/cascade.md).
 # ALIKED keeps all of its 1,024: with its 512 best its second-stage answers lost 1.1 deg on temple.
 _MATCH_KEYPOINTS = {"xfeat": 768}
 
