@@ -67,30 +67,11 @@ def dedup(boxes: np.ndarray, min_side: float = 4.0) -> np.ndarray:
 
 
 def felzenszwalb_boxes(img: np.ndarray, scale: float, work: int = 320) -> np.ndarray:
-    from skimage.segmentation import felzenszwalb
+    """The detector's segment proposals (:func:`dvmcli.detect.segments.segment_boxes`), deduplicated
+    as the other sources are."""
+    from dvmcli.detect.segments import segment_boxes
 
-    h, w = img.shape[:2]
-    s = min(1.0, work / max(h, w))
-    small = cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA)
-    seg = felzenszwalb(small, scale=scale, sigma=0.8, min_size=int(scale / 4) + 5)
-    n = seg.max() + 1
-    ys, xs = np.indices(seg.shape)
-    x0 = np.full(n, np.inf)
-    y0 = np.full(n, np.inf)
-    x1 = np.zeros(n)
-    y1 = np.zeros(n)
-    np.minimum.at(x0, seg.ravel(), xs.ravel())
-    np.minimum.at(y0, seg.ravel(), ys.ravel())
-    np.maximum.at(x1, seg.ravel(), xs.ravel() + 1)
-    np.maximum.at(y1, seg.ravel(), ys.ravel() + 1)
-    single = np.stack([x0, y0, x1, y1], 1)
-    # adjacent pairs (right and down neighbours): one merge step of the hierarchy
-    a = np.concatenate([seg[:, :-1].ravel(), seg[:-1, :].ravel()])
-    b = np.concatenate([seg[:, 1:].ravel(), seg[1:, :].ravel()])
-    pairs = np.unique(np.sort(np.stack([a, b], 1)[a != b], 1), axis=0)
-    merged = np.concatenate([np.minimum(single[pairs[:, 0], :2], single[pairs[:, 1], :2]),
-                             np.maximum(single[pairs[:, 0], 2:], single[pairs[:, 1], 2:])], 1)  # fmt: skip
-    return dedup(np.concatenate([single, merged]) / s)
+    return dedup(segment_boxes(img, scale, max_side=work))
 
 
 def mser_boxes(img: np.ndarray, work: int = 320) -> np.ndarray:
