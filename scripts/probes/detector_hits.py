@@ -6,7 +6,7 @@
 Each pair's query box (its pairs line's ``bbox``) is the truth and is not given to the detector;
 the reference box is. A hit: the top box at IoU >= 0.5 with the truth; recall@10: one of the best
 ten (``Detection.proposals``) is; the AUROC is of ``bbox.score`` for hit against miss. ``--set``
-overrides a field of :class:`~dvmcli.detect.lite.LiteConfig` (``--set proposal_segments=0``).
+overrides a field of :class:`~dvmcli.detect.lite.LiteConfig` (``--set segment_proposals=10``).
 Prints one row a set and every set together.
 """
 

@@ -103,13 +103,8 @@ def first_stage(det, image: np.ndarray, prompt: str | None = None,
     tgt = target_map(det, work, inp, out, ref, app, index) if app is not None else None
     if tgt is not None and det.config.target_proposals:
         tb, _ = decode(tgt, det.config.target_proposals, det.config.min_peak)
-        # Their objectness is the proposal head's heat at their centre cell: the rankers weigh
-        # objectness the same whichever head proposed the box.
-        heat = torch.sigmoid(out[0])
-        cc = ((tb[:, 0] + tb[:, 2]) / 2 // STRIDE).clip(0, heat.shape[1] - 1).astype(int)
-        rr = ((tb[:, 1] + tb[:, 3]) / 2 // STRIDE).clip(0, heat.shape[0] - 1).astype(int)
         boxes = np.concatenate([boxes.reshape(-1, 4), tb])
-        obj = np.concatenate([obj, heat[rr, cc].numpy().astype(np.float64)])
+        obj = np.concatenate([obj, centre_objectness(out, tb)])
     parsed = parse_prompt(prompt)
     like = _colour_map(work, parsed)
     if like is not None:
@@ -132,7 +127,7 @@ def first_stage(det, image: np.ndarray, prompt: str | None = None,
         whole = np.array([[0.0, 0.0, float(W), float(H)]])
         top = np.array([float(obj.max()) if len(obj) else 0.0])
         rows = rank_features(work, inp, out, np.concatenate([boxes.reshape(-1, 4), whole]),
-                                  np.concatenate([obj, top]), like, ref, tgt, app, index)  # fmt: skip
+                             np.concatenate([obj, top]), like, ref, tgt, app, index)  # fmt: skip
         feats, det.whole_image_features = rows[:-1], rows[-1]
         extra = segment_pool(det, work, inp, out, like, ref, tgt, app, index)
         if extra is not None:
@@ -142,20 +137,25 @@ def first_stage(det, image: np.ndarray, prompt: str | None = None,
     return boxes * scale, feats, parsed
 
 
-def segment_pool(det, work, inp, out, like, ref, tgt, app, index, limit: int | None = None):
-    """The best ``limit`` (default ``LiteConfig.segment_proposals``) segment boxes of the working
-    image by the first stage's ranking, after non-maximum suppression: ``(K, 4)`` boxes in
-    working px and their rank features ``(K, len(RANK_FEATURES))``; None where they are off."""
-    k = det.config.segment_proposals if limit is None else limit
+def centre_objectness(out: torch.Tensor, boxes: np.ndarray) -> np.ndarray:
+    """``(N,)`` the proposal head's heat (of its output ``out`` ``(6, h, w)``) at the cell of each
+    box's centre, ``boxes`` ``(N, 4)`` working px: the objectness of boxes another source
+    proposed, so that the rankers weigh objectness the same whichever source proposed a box."""
+    heat = torch.sigmoid(out[0])
+    cc = ((boxes[:, 0] + boxes[:, 2]) / 2 // STRIDE).clip(0, heat.shape[1] - 1).astype(int)
+    rr = ((boxes[:, 1] + boxes[:, 3]) / 2 // STRIDE).clip(0, heat.shape[0] - 1).astype(int)
+    return heat[rr, cc].numpy().astype(np.float64)
+
+
+def segment_pool(det, work, inp, out, like, ref, tgt, app, index):
+    """The best ``LiteConfig.segment_proposals`` segment boxes of the working image by the first
+    stage's ranking, after non-maximum suppression: ``(K, 4)`` boxes in working px and their rank
+    features ``(K, len(RANK_FEATURES))``; None where they are off."""
+    k = det.config.segment_proposals
     if not k:
         return None
     sb = segment_boxes(work, det.config.segment_scale)
-    # Their objectness is the proposal head's heat at their centre, as for the target head's boxes.
-    heat = torch.sigmoid(out[0])
-    cc = ((sb[:, 0] + sb[:, 2]) / 2 // STRIDE).clip(0, heat.shape[1] - 1).astype(int)
-    rr = ((sb[:, 1] + sb[:, 3]) / 2 // STRIDE).clip(0, heat.shape[0] - 1).astype(int)
-    feats = rank_features(work, inp, out, sb, heat[rr, cc].numpy().astype(np.float64), like, ref,
-                               tgt, app, index)  # fmt: skip
+    feats = rank_features(work, inp, out, sb, centre_objectness(out, sb), like, ref, tgt, app, index)
     feats[:, RANK_FEATURES.index("segment")] = 1.0
     keep = nms(sb, det.rank(feats), det.config.nms_iou, limit=k)
     return sb[keep], feats[keep]

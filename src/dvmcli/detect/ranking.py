@@ -37,7 +37,7 @@ RANKINGS = {
         "target",
         "target_iou",
         "segment",
-    ),  # fmt: skip
+    ),
     "both": RANK_FEATURES,
 }
 
