@@ -308,16 +308,23 @@ def test_the_strongest_keypoints_keep_their_order_and_descriptors():
     assert len(f.strongest(0)) == 0
 
 
-def test_the_gate_needs_a_full_keypoint_budget_and_full_size_crops():
+def test_the_gate_needs_a_full_keypoint_budget_and_full_size_crops_or_an_answer_to_check():
     from dvmcli.rotation.matching import CASCADE_STOP, GATE, MatchStats, second_stage_can_help
 
     full = MatchStats((1024, 1024), 30, 12, "essential")
-    assert second_stage_can_help(full, 0.05, 1024, 1.0)
+    weak = GATE.min_confidence / 2  # an answer too weak to be worth checking
+    assert second_stage_can_help(full, weak, 1024, 1.0)
     assert not second_stage_can_help(full, CASCADE_STOP, 1024, 1.0)  # the first stage was sure
-    assert not second_stage_can_help(full, 0.05, 1024, 480 / 512)  # an object too small for the full size
-    assert not second_stage_can_help(MatchStats((1024, 1023), 30, 12, "essential"), 0.05, 1024, 1.0)
+    assert not second_stage_can_help(full, weak, 1024, 480 / 512)  # an object too small for the full size
+    assert not second_stage_can_help(MatchStats((1024, 1023), 30, 12, "essential"), weak, 1024, 1.0)
     assert second_stage_can_help(MatchStats((600, 700), 0, 0, "none"), 0.0, 1024, 1.0,
                                  replace(GATE, min_keypoint_share=0.5))  # fmt: skip
+    # A small or weakly textured crop on which the first stage found an unsure answer: checked.
+    small = MatchStats((400, 500), 60, 30, "essential")
+    assert second_stage_can_help(small, GATE.min_confidence, 1024, 0.5)
+    off = replace(GATE, min_confidence=None)
+    assert not second_stage_can_help(small, GATE.min_confidence, 1024, 0.5, off)
+    assert not second_stage_can_help(small, CASCADE_STOP, 1024, 0.5)
 
 
 def test_crops_are_sized_by_their_object():
@@ -450,6 +457,8 @@ def test_a_shared_reference_file_is_read_and_cut_once(tmp_path, monkeypatch):
 
 @needs_wheels
 def test_every_result_says_which_stage_answered_and_why(tmp_path):
+    from dvmcli.rotation.matching import CASCADE_STOP
+
     mug = EXAMPLES / "mug"
     args = ["estimate", str(mug / "ref.png"), str(mug / "query.png"), "--K", str(mug / "K.json"),
             "--bbox", "99,65,209,191", "--ref-bbox", "94,64,217,190"]  # fmt: skip
@@ -464,7 +473,7 @@ def test_every_result_says_which_stage_answered_and_why(tmp_path):
     assert first["inliers"] <= first["matches"] and first["confidence"] >= ev["fused"]["threshold"]
     # the cascade stopped: the gate says so, and why
     assert ev["gate"] == [{"after": "xfeat", "next": "aliked-n16", "runs": False,
-                           "why": f"confident: {first['confidence']:.2f} >= 0.4"}]  # fmt: skip
+                           "why": f"confident: {first['confidence']:.2f} >= {CASCADE_STOP}"}]  # fmt: skip
     # a plain object: the identity, with the matcher's evidence and the fallback's reason
     domino = EXAMPLES / "domino"
     out = CliRunner().invoke(cli, ["estimate", str(domino / "ref.png"), str(domino / "query.png"),
@@ -474,13 +483,16 @@ def test_every_result_says_which_stage_answered_and_why(tmp_path):
     assert rot["evidence"]["stages"][0]["confidence"] < rot["evidence"]["fused"]["threshold"]
 
 
-def test_the_gate_says_why_it_stops():
-    from dvmcli.rotation.matching import MatchStats, gate_reason
+def test_the_gate_says_why_it_stops_or_runs():
+    from dvmcli.rotation.matching import CASCADE_STOP, MatchStats, gate_decision, gate_reason
 
     full = MatchStats((1024, 1024), 30, 12, "essential")
     assert gate_reason(full, 0.05, 1024, 1.0) is None
-    assert gate_reason(full, 0.5, 1024, 1.0).startswith("confident")
+    assert gate_reason(full, CASCADE_STOP, 1024, 1.0).startswith("confident")
     assert gate_reason(full, 0.05, 1024, 0.5).startswith("small object")
+    assert gate_decision(full, 0.05, 1024, 1.0) == (True, "unsure, textured and large enough")
+    runs, why = gate_decision(full, 0.3, 1024, 0.5)
+    assert runs and why.startswith("unsure with an answer to check: 0.30")
     assert gate_reason(MatchStats((1024, 300), 0, 0, "none"), 0.0, 1024, 1.0).startswith(
         "little texture: 300"
     )

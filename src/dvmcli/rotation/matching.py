@@ -31,6 +31,7 @@ __all__ = [
     "MatchStats",
     "MatcherPrecheck",
     "cascade_pick",
+    "gate_decision",
     "gate_reason",
     "matching_confidence",
     "second_stage_can_help",
@@ -114,21 +115,25 @@ CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
 
 
 FEATURE_CACHE = 4  # features of this many of the latest crops are kept (per extractor)
-# A cascade stops at the first extractor this confident (P(error < 15 deg)). With XFeat's 768
-# points its confidence reads lower than with 1,024 (fewer inliers for the same answer): at 0.5
-# the second stage ran on 31 of the 60 fox pairs instead of 24, at 0.4 on 25.
-CASCADE_STOP = 0.4
+# A cascade stops at the first extractor this confident (P(error < 15 deg)). Replayed on the
+# suite from runs that record every stage (scripts/probes/cascade_replay.py), stopping at 0.7
+# instead of 0.4 lowered the mean error on ten of its eleven sets (fox -1.7 deg, co3d-apple -1.5,
+# synth textured large -0.9; spaceship +0.05): between 0.4 and 0.7 XFeat's answers are often a
+# few degrees off where ALIKED's are closer, and its confidence says so. At 0.8 spaceship lost
+# 0.7 deg (ALIKED answers at confidence 1.0 that were 13-22 deg off). With XFeat's 768 points its
+# confidence reads lower than with 1,024 (fewer inliers for the same answer).
+CASCADE_STOP = 0.7
 
 
-def cascade_pick(results: Iterable[T], confidence: Callable[[T], float]) -> T:
-    """A cascade's answer: the first result at least :data:`CASCADE_STOP` confident,
-    else the most confident (the earliest on ties). ``results`` is consumed lazily,
-    so the stages after the one that stops are never run."""
+def cascade_pick(results: Iterable[T], confidence: Callable[[T], float], stop: float = CASCADE_STOP) -> T:
+    """A cascade's answer: the first result at least ``stop`` confident (default
+    :data:`CASCADE_STOP`), else the most confident (the earliest on ties). ``results`` is
+    consumed lazily, so the stages after the one that stops are never run."""
     best = None
     for cur in results:
         if best is None or confidence(cur) > confidence(best):
             best = cur
-        if confidence(best) >= CASCADE_STOP:
+        if confidence(best) >= stop:
             break
     return best
 
@@ -154,6 +159,9 @@ class CascadeGate:
     numbers are in docs/experiments/cascade.md).
     """
 
+    # The cascade ends at the first stage at least this confident (above 1: every stage runs
+    # that the rules below let run; scripts/probes/cascade_replay.py records so).
+    stop: float = CASCADE_STOP
     # The first extractor filled at least this share of its keypoint budget on both crops.
     # Fewer keypoints mean too little texture (plain, weakly textured or tiny objects):
     # there the second extractor found no answer either, while every answer it added on
@@ -163,24 +171,42 @@ class CascadeGate:
     # their object (FeatureMatching.crop_size), so a smaller crop is an object too small to
     # show the detail the second extractor needs (at 512 px and 4x: under 128 image px).
     min_crop_share: float = 1.0
+    # ... unless the first extractor found an answer at least this confident (None: never): a weak
+    # answer on a small or weakly textured crop is evidence of texture that the second extractor
+    # can confirm or correct, while plain objects give XFeat nothing (confidence under 0.05 on
+    # nearly every plain pair), so they stay cheap. Replayed on the suite: synth textured large
+    # -1.4 deg, small -0.3, plain large -0.3, the real sets the same (their crops are full-size
+    # and textured); 0.05 and 0.1 scored alike, 0.1 runs ALIKED on fewer pairs.
+    min_confidence: float | None = 0.1
 
 
 GATE = CascadeGate()
+
+
+def gate_decision(
+    stats: MatchStats, confidence: float, budget: int, crop_share: float, gate: CascadeGate = GATE
+) -> tuple[bool, str]:
+    """Whether a cascade's next stage may run after a stage that saw ``stats`` with
+    ``confidence``, and why, in words (the result's ``rotation.evidence.gate``)."""
+    if confidence >= gate.stop:
+        return False, f"confident: {confidence:.2f} >= {gate.stop:g}"
+    if gate.min_confidence is not None and confidence >= gate.min_confidence:
+        return True, f"unsure with an answer to check: {confidence:.2f} >= {gate.min_confidence:g}"
+    if crop_share < gate.min_crop_share:
+        return False, f"small object: crop {crop_share:.2f} of the working size < {gate.min_crop_share:g}"
+    need = gate.min_keypoint_share * budget
+    if min(stats.keypoints) < need:
+        return False, f"little texture: {min(stats.keypoints)} keypoints in a crop < {need:g}"
+    return True, "unsure, textured and large enough"
 
 
 def gate_reason(
     stats: MatchStats, confidence: float, budget: int, crop_share: float, gate: CascadeGate = GATE
 ) -> str | None:
     """Why a cascade's next stage may not run after a stage that saw ``stats`` with
-    ``confidence``, in words; None where it may run (:func:`second_stage_can_help`)."""
-    if confidence >= CASCADE_STOP:
-        return f"confident: {confidence:.2f} >= {CASCADE_STOP}"
-    if crop_share < gate.min_crop_share:
-        return f"small object: crop {crop_share:.2f} of the working size < {gate.min_crop_share:g}"
-    need = gate.min_keypoint_share * budget
-    if min(stats.keypoints) < need:
-        return f"little texture: {min(stats.keypoints)} keypoints in a crop < {need:g}"
-    return None
+    ``confidence``, in words; None where it may run (:func:`gate_decision`)."""
+    runs, why = gate_decision(stats, confidence, budget, crop_share, gate)
+    return None if runs else why
 
 
 def second_stage_can_help(
@@ -189,7 +215,7 @@ def second_stage_can_help(
     """Whether a cascade's next stage may run after a stage that saw ``stats`` with ``confidence``.
 
     ``budget`` is that stage's keypoint budget per crop; ``crop_share`` the smaller crop's
-    side over the full working size. A stage at least :data:`CASCADE_STOP` confident ends
+    side over the full working size. A stage at least ``gate.stop`` confident ends
     the cascade anyway.
     """
     return gate_reason(stats, confidence, budget, crop_share, gate) is None
@@ -391,16 +417,15 @@ class FeatureMatching:
                 stages.append(run[4])
                 last = i + 1 == len(self.stages)
                 # Recorded before the yield: cascade_pick stops consuming at a confident stage.
-                why = None if last else gate_reason(run[2], run[1], self.max_keypoints, share, self.gate)
                 if not last:
+                    go, why = gate_decision(run[2], run[1], self.max_keypoints, share, self.gate)
                     gates.append({"after": run[4]["features"], "next": self._stage_names[i + 1][0],
-                                  "runs": why is None,
-                                  "why": why or "unsure, textured and large enough"})  # fmt: skip
+                                  "runs": go, "why": why})  # fmt: skip
                 yield run
-                if last or why is not None:
+                if last or not go:
                     return
 
-        sol, conf, self.last_stats, pts, rec = cascade_pick(runs(), lambda run: run[1])
+        sol, conf, self.last_stats, pts, rec = cascade_pick(runs(), lambda run: run[1], self.gate.stop)
         if sol is None:
             st = self.last_stats
             if st.model == "precheck":
