@@ -308,7 +308,7 @@ def test_the_strongest_keypoints_keep_their_order_and_descriptors():
     assert len(f.strongest(0)) == 0
 
 
-def test_the_gate_needs_a_full_keypoint_budget_and_full_size_crops_or_an_answer_to_check():
+def test_the_gate_needs_full_size_crops_and_a_full_keypoint_budget_or_an_answer_to_check():
     from dvmcli.rotation.matching import CASCADE_STOP, GATE, MatchStats, second_stage_can_help
 
     full = MatchStats((1024, 1024), 30, 12, "essential")
@@ -319,12 +319,15 @@ def test_the_gate_needs_a_full_keypoint_budget_and_full_size_crops_or_an_answer_
     assert not second_stage_can_help(MatchStats((1024, 1023), 30, 12, "essential"), weak, 1024, 1.0)
     assert second_stage_can_help(MatchStats((600, 700), 0, 0, "none"), 0.0, 1024, 1.0,
                                  replace(GATE, min_keypoint_share=0.5))  # fmt: skip
-    # A small or weakly textured crop on which the first stage found an unsure answer: checked.
-    small = MatchStats((400, 500), 60, 30, "essential")
-    assert second_stage_can_help(small, GATE.min_confidence, 1024, 0.5)
+    # A weakly textured full-size crop on which the first stage found an unsure answer: checked;
+    # on a small crop, not.
+    weakly = MatchStats((400, 500), 60, 30, "essential")
+    assert second_stage_can_help(weakly, GATE.min_confidence, 1024, 1.0)
+    assert not second_stage_can_help(weakly, weak, 1024, 1.0)
+    assert not second_stage_can_help(weakly, GATE.min_confidence, 1024, 0.5)
     off = replace(GATE, min_confidence=None)
-    assert not second_stage_can_help(small, GATE.min_confidence, 1024, 0.5, off)
-    assert not second_stage_can_help(small, CASCADE_STOP, 1024, 0.5)
+    assert not second_stage_can_help(weakly, GATE.min_confidence, 1024, 1.0, off)
+    assert not second_stage_can_help(weakly, CASCADE_STOP, 1024, 1.0)
 
 
 def test_crops_are_sized_by_their_object():
@@ -491,8 +494,8 @@ def test_the_gate_says_why_it_stops_or_runs():
     assert gate_reason(full, CASCADE_STOP, 1024, 1.0).startswith("confident")
     assert gate_reason(full, 0.05, 1024, 0.5).startswith("small object")
     assert gate_decision(full, 0.05, 1024, 1.0) == (True, "unsure, textured and large enough")
-    runs, why = gate_decision(full, 0.3, 1024, 0.5)
-    assert runs and why.startswith("unsure with an answer to check: 0.30")
+    runs, why = gate_decision(MatchStats((1024, 300), 60, 30, "essential"), 0.3, 1024, 1.0)
+    assert runs and why.startswith("unsure, large enough, an answer to check: 0.30")
     assert gate_reason(MatchStats((1024, 300), 0, 0, "none"), 0.0, 1024, 1.0).startswith(
         "little texture: 300"
     )

@@ -171,12 +171,14 @@ class CascadeGate:
     # their object (FeatureMatching.crop_size), so a smaller crop is an object too small to
     # show the detail the second extractor needs (at 512 px and 4x: under 128 image px).
     min_crop_share: float = 1.0
-    # ... unless the first extractor found an answer at least this confident (None: never): a weak
-    # answer on a small or weakly textured crop is evidence of texture that the second extractor
-    # can confirm or correct, while plain objects give XFeat nothing (confidence under 0.05 on
-    # nearly every plain pair), so they stay cheap. Replayed on the suite: synth textured large
-    # -1.4 deg, small -0.3, plain large -0.3, the real sets the same (their crops are full-size
-    # and textured); 0.05 and 0.1 scored alike, 0.1 runs ALIKED on fewer pairs.
+    # ... and on such crops, fewer keypoints than the first rule asks do not stop it where the
+    # first extractor found an answer at least this confident (None: they always do): a weak answer
+    # on a weakly textured object is texture that the second extractor can confirm or correct,
+    # while plain objects give XFeat nothing (confidence under 0.05 on nearly every plain pair), so
+    # they stay cheap. Replayed on the suite (at the stop of 0.7): synth textured large -1.4 deg
+    # mean (p 0.19; 7 pairs better, 3 worse by over 1 deg), plain large -0.2, the real sets the
+    # same (their crops are textured). Letting it also override the crop rule changed synth textured
+    # small by -0.3 (p 0.86, 8 better and 8 worse) for 2.6x its batch time.
     min_confidence: float | None = 0.1
 
 
@@ -190,14 +192,14 @@ def gate_decision(
     ``confidence``, and why, in words (the result's ``rotation.evidence.gate``)."""
     if confidence >= gate.stop:
         return False, f"confident: {confidence:.2f} >= {gate.stop:g}"
-    if gate.min_confidence is not None and confidence >= gate.min_confidence:
-        return True, f"unsure with an answer to check: {confidence:.2f} >= {gate.min_confidence:g}"
     if crop_share < gate.min_crop_share:
         return False, f"small object: crop {crop_share:.2f} of the working size < {gate.min_crop_share:g}"
     need = gate.min_keypoint_share * budget
-    if min(stats.keypoints) < need:
-        return False, f"little texture: {min(stats.keypoints)} keypoints in a crop < {need:g}"
-    return True, "unsure, textured and large enough"
+    if min(stats.keypoints) >= need:
+        return True, "unsure, textured and large enough"
+    if gate.min_confidence is not None and confidence >= gate.min_confidence:
+        return True, f"unsure, large enough, an answer to check: {confidence:.2f} >= {gate.min_confidence:g}"
+    return False, f"little texture: {min(stats.keypoints)} keypoints in a crop < {need:g}"
 
 
 def gate_reason(
