@@ -16,6 +16,7 @@ machine; with one it joins that cluster. Needs the ``[ray]`` extra.
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections.abc import Callable
 from dataclasses import asdict
@@ -101,6 +102,9 @@ def run_ray(
     results = iter(())
     if good:
         _init_ray(address)
+        # Ray Data logs each dataset's plan and timing at INFO, and a warning that its progress bars
+        # are off, to the terminal the CLI draws its own progress on; its errors still show.
+        logging.getLogger("ray.data").setLevel(logging.ERROR)
         ctx = ray.data.DataContext.get_current()
         ctx.execution_options.preserve_order = True  # results in the groups' order, as the local engine's
         ctx.enable_progress_bars = False  # the CLI draws its own
