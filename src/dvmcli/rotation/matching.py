@@ -117,11 +117,12 @@ CONFIDENCE_FIT = {"a": 2.44, "b": 3.12, "c": -12.31}
 FEATURE_CACHE = 4  # features of this many of the latest crops are kept (per extractor)
 # A cascade stops at the first extractor this confident (P(error < 15 deg)). Replayed on the
 # suite from runs that record every stage (scripts/probes/cascade_replay.py), stopping at 0.7
-# instead of 0.4 lowered the mean error on ten of its eleven sets (fox -1.7 deg, co3d-apple -1.5,
-# synth textured large -0.9; spaceship +0.05): between 0.4 and 0.7 XFeat's answers are often a
-# few degrees off where ALIKED's are closer, and its confidence says so. At 0.8 spaceship lost
-# 0.7 deg (ALIKED answers at confidence 1.0 that were 13-22 deg off). With XFeat's 768 points its
-# confidence reads lower than with 1,024 (fewer inliers for the same answer).
+# instead of 0.4 lowered the mean error on eight of its eleven sets and left two as they were
+# (fox -1.7 deg, co3d-apple -1.5, synth textured large -0.9; spaceship +0.05): between 0.4 and
+# 0.7 XFeat's answers are often a few degrees off where ALIKED's are closer, and its confidence
+# says so. At 0.8 spaceship lost 0.7 deg (ALIKED answers at confidence 1.0 that were 13-22 deg
+# off). With XFeat's 768 points its confidence reads lower than with 1,024 (fewer inliers for
+# the same answer).
 CASCADE_STOP = 0.7
 
 
