@@ -330,6 +330,84 @@ def test_the_gate_needs_full_size_crops_and_a_full_keypoint_budget_or_an_answer_
     assert not second_stage_can_help(weakly, CASCADE_STOP, 1024, 1.0)
 
 
+@needs_wheels
+def test_a_small_objects_unsure_answer_is_matched_again_at_the_full_size(monkeypatch):
+    from dvmcli.rotation.matching import GATE, FeatureMatching, MatchStats
+    from dvmcli.rotation.two_view import TwoViewRotation
+
+    be = FeatureMatching()
+    seen = []
+    answers = {256: 0.3, be.input_size: 0.6}  # confidence of each pass, by the crops' side
+
+    def fake_cascade(ref_crop, query_crop, K_ref, K_query):
+        side = ref_crop.shape[0]
+        seen.append((side, query_crop.shape[0], float(K_ref[0, 0])))
+        sol = TwoViewRotation(np.eye(3), np.ones(60, bool), "essential", 60, 0)
+        pts = (np.full((3, 2), side / 2), np.full((3, 2), side / 2))  # the crops' centre
+        rec = {"features": "xfeat"}
+        ev = {"crop_px": [side, query_crop.shape[0]], "stages": [rec], "gate": []}
+        return sol, answers[side], MatchStats((500, 500), 60, 40, "essential"), pts, rec, ev
+
+    monkeypatch.setattr(be, "_cascade", fake_cascade)
+    small = np.zeros((256, 256, 3), np.uint8)
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    est, pts = be.estimate(small, small, K, K)
+    # Matched again with both crops and their intrinsics enlarged to the full size; that pass won.
+    assert seen == [(256, 256, 300.0), (be.input_size, be.input_size, 300.0 * be.input_size / 256)]
+    assert est.confidence == 0.6 and est.evidence["best_pass"] == "full size"
+    assert est.evidence["full_size"]["crop_px"] == [be.input_size] * 2
+    assert est.evidence["full_size"]["why"].startswith("a small object's unsure answer: 0.30")
+    np.testing.assert_allclose(pts[0], 128.0)  # the matches in the small crops' pixels: their centre
+    # A first pass more confident than the second keeps its answer, and says the second was tried.
+    answers[be.input_size] = 0.2
+    seen.clear()
+    est, _ = be.estimate(small, small, K, K)
+    assert len(seen) == 2 and est.confidence == 0.3 and "best_pass" not in est.evidence
+    # No second pass where the first is sure, has no answer worth checking, or the crops are full-size.
+    for conf in (GATE.stop, GATE.recheck_small / 2):
+        answers[256] = conf
+        seen.clear()
+        est, _ = be.estimate(small, small, K, K)
+        assert len(seen) == 1 and "full_size" not in est.evidence
+    big = np.zeros((be.input_size, be.input_size, 3), np.uint8)
+    answers[be.input_size] = 0.3
+    seen.clear()
+    be.estimate(big, big, K, K)
+    assert len(seen) == 1
+
+
+@needs_wheels
+def test_the_estimator_cuts_a_small_objects_boxes_again_for_the_second_pass(monkeypatch):
+    from dvmcli import Estimator
+    from dvmcli.crop import square_box
+    from dvmcli.rotation.matching import MatchStats
+    from dvmcli.rotation.two_view import TwoViewRotation
+
+    est = Estimator.from_pretrained()
+    matcher = est.rotation.matcher
+    seen = []
+
+    def fake_cascade(ref_crop, query_crop, K_ref, K_query):
+        seen.append((ref_crop.shape[0], float(K_query[0, 0])))
+        conf = 0.6 if ref_crop.shape[0] == matcher.input_size else 0.3
+        sol = TwoViewRotation(np.eye(3), np.ones(60, bool), "essential", 60, 0)
+        rec = {"features": "xfeat"}
+        ev = {"crop_px": [ref_crop.shape[0], query_crop.shape[0]], "stages": [rec], "gate": []}
+        return sol, conf, MatchStats((500, 500), 60, 40, "essential"), (np.zeros((3, 2)),) * 2, rec, ev
+
+    monkeypatch.setattr(matcher, "_cascade", fake_cascade)
+    mug = EXAMPLES / "mug"
+    box = (140, 110, 180, 150)  # a 40 px object: its crops are under the full size
+    res = est(mug / "ref.png", mug / "query.png", K=mug / "K.json", bbox=box, ref_bbox=box)
+    assert len(seen) == 2 and seen[0][0] < matcher.input_size == seen[1][0]
+    # The second pass's query crop was cut from the image at the full size: its focal length is
+    # the image's times the full size over the box's square, not an enlarged small crop's.
+    fx = json.loads((mug / "K.json").read_text())["fx"]
+    side = square_box(box, est.config.crop_scale)[2]
+    assert seen[1][1] == pytest.approx(fx * matcher.input_size / side)
+    assert res.evidence["best_pass"] == "full size"
+
+
 def test_crops_are_sized_by_their_object():
     from dvmcli.rotation.matching import FeatureMatching, working_size
 

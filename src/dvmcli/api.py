@@ -149,9 +149,21 @@ class Estimator:
     def _rotate(self, pair: Pair, rbox: Detection, box: Detection, warnings: list[str]):
         """Crops and the rotation backend: ``(delta_R (3, 3), confidence, source, stage, evidence)``,
         ``delta_R`` finite always (:class:`~dvmcli.rotation.base.RotationEstimate`)."""
-        ref_crop, ref_cp = self.references.crop(pair.ref, rbox.xyxy, self.config.crop_scale, self.crop)
+        scale = self.config.crop_scale
+        ref_crop, ref_cp = self.references.crop(pair.ref, rbox.xyxy, scale, self.crop)
         q_crop, q_cp = self.crop(pair.query, box.xyxy)
-        est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(pair.K_ref), q_cp.crop_K(pair.K))
+        kw = {}
+        if getattr(self.rotation, "takes_full_size", False):
+            side = self.rotation.input_size
+
+            def full_size():
+                # The same boxes cut again at the backend's full size (for a small object's second look).
+                r, r_cp = crop_square(pair.ref, rbox.xyxy, side, scale)
+                q, q_cp2 = crop_square(pair.query, box.xyxy, side, scale)
+                return r, q, r_cp.crop_K(pair.K_ref), q_cp2.crop_K(pair.K)
+
+            kw["full_size"] = full_size
+        est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(pair.K_ref), q_cp.crop_K(pair.K), **kw)
         warnings.extend(est.warnings)
         dR = np.asarray(est.delta_R, dtype=np.float64)
         confidence = float(est.confidence) if np.isfinite(est.confidence) else 0.0

@@ -118,6 +118,7 @@ class FusedRotation:
     name = "fused"
     # --weights names the network's weights, so it needs a network fallback (checked below).
     accepts = frozenset({"features", "weights", "fallback", "precision"})
+    takes_full_size = True  # its call takes ``full_size`` (the matcher's second pass for small objects)
 
     def __init__(
         self,
@@ -168,8 +169,10 @@ class FusedRotation:
         K_r, K_q = np.diag([s_r, s_r, 1.0]) @ K_ref, np.diag([s_q, s_q, 1.0]) @ K_query
         return self.network(small[0], small[1], K_r, K_q, matches=matches)
 
-    def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
-        matched, pts = self.matcher.estimate(ref_crop, query_crop, K_ref, K_query)
+    def __call__(self, ref_crop, query_crop, K_ref, K_query, full_size=None) -> RotationEstimate:
+        """``full_size``: the matcher's second pass for small objects
+        (:meth:`dvmcli.rotation.matching.FeatureMatching.estimate`)."""
+        matched, pts = self.matcher.estimate(ref_crop, query_crop, K_ref, K_query, full_size)
         network = None
         if self.network is not None and matched.confidence < self.fusion.matcher_confidence:
             use = pts if self.fusion.fallback == "matches" else None

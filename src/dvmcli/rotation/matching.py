@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TypeVar
 
+import cv2
 import numpy as np
 
 from dvmcli.rotation.base import ROTATIONS, RotationEstimate
@@ -181,6 +182,12 @@ class CascadeGate:
     # same (their crops are textured). Letting it also override the crop rule changed synth textured
     # small by -0.3 (p 0.86, 8 better and 8 worse) for 2.6x its batch time.
     min_confidence: float | None = 0.1
+    # A small object's crops (under the full working size) whose best answer is at least this
+    # confident but under ``stop`` are matched again, cascade and all, enlarged to the full working
+    # size, and the more confident pass answers (None: never). Unsure answers there are texture
+    # seen too coarsely: replayed on the suite (both passes recorded), synth textured small -1.9 deg
+    # mean (p 0.002) re-matching 32 of its 120 pairs; no other set has such pairs.
+    recheck_small: float | None = 0.1
 
 
 GATE = CascadeGate()
@@ -239,6 +246,8 @@ class FeatureMatching:
 
     name = "matching"
     accepts = frozenset({"features", "precision"})
+    # Its call takes ``full_size``: the pair's boxes cut again at the full working size, on demand.
+    takes_full_size = True
 
     def __init__(
         self,
@@ -402,13 +411,12 @@ class FeatureMatching:
         rec["matrix"] = None if sol is None else np.round(sol.R, 7).tolist()
         return sol, conf, stats, (p0, p1), rec
 
-    def __call__(self, ref_crop, query_crop, K_ref, K_query) -> RotationEstimate:
-        return self.estimate(ref_crop, query_crop, K_ref, K_query)[0]
+    def __call__(self, ref_crop, query_crop, K_ref, K_query, full_size=None) -> RotationEstimate:
+        return self.estimate(ref_crop, query_crop, K_ref, K_query, full_size)[0]
 
-    def estimate(self, ref_crop, query_crop, K_ref, K_query) -> tuple[RotationEstimate, tuple]:
-        """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
-        ``(M, 2)`` float pixels of the two crops (corner origin), outliers included."""
-
+    def _cascade(self, ref_crop, query_crop, K_ref, K_query):
+        """The cascade on one pair of crops: ``(solution, confidence, MatchStats, matches, record,
+        evidence)``, the most confident stage's (:func:`cascade_pick`)."""
         share = min(ref_crop.shape[0], query_crop.shape[0]) / self.input_size  # of the full working size
         stages, gates = [], []
         evidence = {"crop_px": [int(ref_crop.shape[0]), int(query_crop.shape[0])],
@@ -428,7 +436,48 @@ class FeatureMatching:
                 if last or not go:
                     return
 
-        sol, conf, self.last_stats, pts, rec = cascade_pick(runs(), lambda run: run[1], self.gate.stop)
+        return (*cascade_pick(runs(), lambda run: run[1], self.gate.stop), evidence)
+
+    def _enlarged(self, crop: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``crop`` resized to the full working size (bilinear, as crops are cut) and its intrinsics
+        (corner-origin pixels: ``K`` scales exactly); unchanged where it is that size already."""
+        s = self.input_size / crop.shape[0]
+        if s == 1:
+            return crop, K
+        big = cv2.resize(crop, (self.input_size, self.input_size), interpolation=cv2.INTER_LINEAR)
+        return big, np.diag([s, s, 1.0]) @ np.asarray(K, np.float64)
+
+    def estimate(
+        self, ref_crop, query_crop, K_ref, K_query, full_size=None
+    ) -> tuple[RotationEstimate, tuple]:
+        """The estimate and the tentative matches it came from: ``(p_ref, p_query)``,
+        ``(M, 2)`` float pixels of the two crops (corner origin), outliers included.
+
+        ``full_size``: a callable that returns the same two boxes cut at the full working size from
+        their images, ``(ref_crop, query_crop, K_ref, K_query)``, for a small object's second pass
+        (:attr:`CascadeGate.recheck_small`); None: the crops are enlarged instead (a second
+        interpolation: on the suite's small textured objects it won back 1.4 deg of the 1.9 that
+        cutting them again did).
+        """
+        sol, conf, stats, pts, rec, evidence = self._cascade(ref_crop, query_crop, K_ref, K_query)
+        recheck = self.gate.recheck_small
+        small = min(ref_crop.shape[0], query_crop.shape[0]) < self.input_size
+        if recheck is not None and small and sol is not None and recheck <= conf < self.gate.stop:
+            if full_size is not None:
+                r, q, Kr, Kq = full_size()
+            else:
+                (r, Kr), (q, Kq) = self._enlarged(ref_crop, K_ref), self._enlarged(query_crop, K_query)
+            sr, sq = r.shape[0] / ref_crop.shape[0], q.shape[0] / query_crop.shape[0]
+            again = self._cascade(r, q, Kr, Kq)
+            evidence["full_size"] = again[5]
+            evidence["full_size"]["why"] = (
+                f"a small object's unsure answer: {conf:.2f} in [{recheck:g}, {self.gate.stop:g})"
+            )
+            if again[0] is not None and again[1] > conf:
+                sol, conf, stats, (p0, p1), rec = again[:5]
+                pts = (p0 / sr, p1 / sq)  # back to the crops' pixels
+                evidence["best_pass"] = "full size"
+        self.last_stats = stats
         if sol is None:
             st = self.last_stats
             if st.model == "precheck":
