@@ -158,9 +158,9 @@ class Estimator:
 
             def full_size():
                 # The same boxes cut again at the backend's full size (for a small object's second look).
-                r, r_cp = crop_square(pair.ref, rbox.xyxy, side, scale)
-                q, q_cp2 = crop_square(pair.query, box.xyxy, side, scale)
-                return r, q, r_cp.crop_K(pair.K_ref), q_cp2.crop_K(pair.K)
+                (r, r_params), (q, q_params) = (crop_square(pair.ref, rbox.xyxy, side, scale),
+                                                crop_square(pair.query, box.xyxy, side, scale))  # fmt: skip
+                return r, q, r_params.crop_K(pair.K_ref), q_params.crop_K(pair.K)
 
             kw["full_size"] = full_size
         est = self.rotation(ref_crop, q_crop, ref_cp.crop_K(pair.K_ref), q_cp.crop_K(pair.K), **kw)
