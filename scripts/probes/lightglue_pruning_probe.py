@@ -63,7 +63,7 @@ def probe(args: argparse.Namespace) -> None:
             (rc, rp), (qc, qp) = est.crop(ref, rbox), est.crop(query, qbox)
             Kr, Kq = rp.crop_K(K_ref), qp.crop_K(K)
             R_gt = torch.tensor(gts[spec.id]["R_delta"], dtype=torch.float64)
-            sol, conf, stats, _ = m._stage(0, rc, qc, Kr, Kq)
+            sol, conf, stats, _, _ = m._stage(0, rc, qc, Kr, Kq)
             share = min(rc.shape[0], qc.shape[0]) / m.input_size
             row = {"id": spec.id, "identity_error_deg": err(None, R_gt),
                    "first": {"conf": conf, "error_deg": err(sol, R_gt)}, "second": {}}  # fmt: skip
@@ -76,7 +76,7 @@ def probe(args: argparse.Namespace) -> None:
                     lg._width_confidence = lg.model.conf.width_confidence = width
                     lg.model.conf.depth_confidence = depth
                     t0 = time.perf_counter()
-                    sol1, conf1, stats1, _ = m._stage(1, rc, qc, Kr, Kq)
+                    sol1, conf1, stats1, _, _ = m._stage(1, rc, qc, Kr, Kq)
                     ms = 1e3 * (time.perf_counter() - t0)
                     row["second"][name] = {
                         "conf": conf1, "error_deg": err(sol1, R_gt), "matches": stats1.matches,
