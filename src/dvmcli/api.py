@@ -69,12 +69,15 @@ class Estimator:
         """The detector ``name`` (default: the one that finds query boxes), built on first use."""
         return self.detectors(name or self.detectors.default)
 
-    def crop(self, image: np.ndarray, xyxy, scale: float | None = None):
+    def crop(self, image: np.ndarray, xyxy, scale: float | None = None, side: int | None = None):
         """The rotation backend's square crop around the box ``xyxy`` (image pixels), at the side
-        the backend wants for that object: ``(S, S, 3)`` and its :class:`~dvmcli.crop.CropParams`.
-        ``scale`` enlarges the box's longer side (default ``config.crop_scale``)."""
+        the backend wants for that object (or ``side`` px): ``(S, S, 3)`` and its
+        :class:`~dvmcli.crop.CropParams`. ``scale`` enlarges the box's longer side (default
+        ``config.crop_scale``)."""
         scale = self.config.crop_scale if scale is None else scale
-        return crop_square(image, xyxy, crop_size(self.rotation, square_box(xyxy, scale)[2]), scale)
+        if side is None:
+            side = crop_size(self.rotation, square_box(xyxy, scale)[2])
+        return crop_square(image, xyxy, side, scale)
 
     def __call__(self, ref: ImageLike, query: ImageLike, *, prompt: str | None = None, K: Any = None,
                  K_ref: Any = None, bbox: Any = None, ref_bbox: Any = None, ref_rotation: Any = None,
@@ -149,17 +152,18 @@ class Estimator:
     def _rotate(self, pair: Pair, rbox: Detection, box: Detection, warnings: list[str]):
         """Crops and the rotation backend: ``(delta_R (3, 3), confidence, source, stage, evidence)``,
         ``delta_R`` finite always (:class:`~dvmcli.rotation.base.RotationEstimate`)."""
-        scale = self.config.crop_scale
-        ref_crop, ref_cp = self.references.crop(pair.ref, rbox.xyxy, scale, self.crop)
+        ref_crop, ref_cp = self.references.crop(pair.ref, rbox.xyxy, self.config.crop_scale, self.crop)
         q_crop, q_cp = self.crop(pair.query, box.xyxy)
         kw = {}
         if getattr(self.rotation, "takes_full_size", False):
-            side = self.rotation.input_size
 
             def full_size():
                 # The same boxes cut again at the backend's full size (for a small object's second look).
-                (r, r_params), (q, q_params) = (crop_square(pair.ref, rbox.xyxy, side, scale),
-                                                crop_square(pair.query, box.xyxy, side, scale))  # fmt: skip
+                side = self.rotation.input_size
+                (r, r_params), (q, q_params) = (
+                    self.crop(pair.ref, rbox.xyxy, side=side),
+                    self.crop(pair.query, box.xyxy, side=side),
+                )
                 return r, q, r_params.crop_K(pair.K_ref), q_params.crop_K(pair.K)
 
             kw["full_size"] = full_size
